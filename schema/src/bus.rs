@@ -1,0 +1,151 @@
+//! Bus names and the names of every service on a bus.
+//!
+//! A bus is an iceoryx2 domain of its own (its own file prefix) and every
+//! service on it is named `<bus>/v1/...`. The only way to build a service name
+//! is through [`BusName`], so no process can disagree about them.
+
+use core::fmt;
+
+use iceoryx2::prelude::ServiceName;
+
+use crate::name::{Name, NameError, validate_identifier};
+
+/// Bus used when neither `--bus` nor `TRACKBUS_BUS` says otherwise.
+pub const DEFAULT_BUS: &str = "trackbus";
+/// Environment variable naming the bus.
+pub const BUS_ENV: &str = "TRACKBUS_BUS";
+/// Version of the shared-memory layout; part of every service name and type
+/// name. Bump it whenever any payload or header changes.
+pub const LAYOUT_VERSION: &str = "v1";
+
+/// A validated bus name: 1..=32 bytes of `A-Z a-z 0-9 _ -`.
+#[derive(Clone, PartialEq, Eq, Hash)]
+pub struct BusName(String);
+
+impl BusName {
+    /// Longest bus name in bytes.
+    pub const MAX_LEN: usize = 32;
+
+    /// A validated bus name.
+    pub fn new(name: &str) -> Result<Self, NameError> {
+        validate_identifier(name, Self::MAX_LEN)?;
+        Ok(Self(name.to_owned()))
+    }
+
+    /// The name as given.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// The iceoryx2 `global.prefix` of this bus: every file the bus creates in
+    /// `/dev/shm` and in iceoryx2's root directory starts with it, so two buses
+    /// never share a resource.
+    pub fn file_prefix(&self) -> String {
+        format!("tb_{}_", self.0)
+    }
+
+    fn service(&self, rest: &str) -> Result<ServiceName, NameError> {
+        let full = format!("{}/{LAYOUT_VERSION}/{rest}", self.0);
+        // Every component was validated, and the longest possible name is far
+        // below iceoryx2's 255-byte limit; a failure here is a schema bug.
+        ServiceName::new(&full).map_err(|_| NameError::TooLong {
+            len: full.len(),
+            name: full,
+            max: 255,
+        })
+    }
+
+    /// `<bus>/v1/raw`: the queue every driver publishes raw samples into.
+    pub fn raw_service(&self) -> Result<ServiceName, NameError> {
+        self.service("raw")
+    }
+
+    /// `<bus>/v1/pose/<target>`: the latest pose of one target.
+    pub fn pose_service(&self, target: &Name) -> Result<ServiceName, NameError> {
+        self.service(&format!("pose/{}", checked(target)?))
+    }
+
+    /// `<bus>/v1/poses`: every pose of every target, in order, for recorders
+    /// and the latency tool.
+    pub fn pose_stream_service(&self) -> Result<ServiceName, NameError> {
+        self.service("poses")
+    }
+
+    /// `<bus>/v1/status`: the latest [`crate::BusStatus`] snapshot.
+    pub fn status_service(&self) -> Result<ServiceName, NameError> {
+        self.service("status")
+    }
+
+    /// `<bus>/v1/truth/<device>`: ground truth published by a simulated device.
+    pub fn truth_service(&self, device: &Name) -> Result<ServiceName, NameError> {
+        self.service(&format!("truth/{}", checked(device)?))
+    }
+}
+
+fn checked(name: &Name) -> Result<&str, NameError> {
+    let s = name.as_str();
+    if s.is_empty() {
+        Err(NameError::Empty)
+    } else {
+        Ok(s)
+    }
+}
+
+impl fmt::Debug for BusName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "BusName({:?})", self.0)
+    }
+}
+
+impl fmt::Display for BusName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl core::str::FromStr for BusName {
+    type Err = NameError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        BusName::new(s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn service_names_are_versioned_under_the_bus() {
+        let bus = BusName::new("lab-1").unwrap();
+        let head = Name::new("head").unwrap();
+        assert_eq!(bus.raw_service().unwrap().as_str(), "lab-1/v1/raw");
+        assert_eq!(
+            bus.pose_service(&head).unwrap().as_str(),
+            "lab-1/v1/pose/head"
+        );
+        assert_eq!(
+            bus.pose_stream_service().unwrap().as_str(),
+            "lab-1/v1/poses"
+        );
+        assert_eq!(bus.status_service().unwrap().as_str(), "lab-1/v1/status");
+        assert_eq!(
+            bus.truth_service(&head).unwrap().as_str(),
+            "lab-1/v1/truth/head"
+        );
+        assert_eq!(bus.file_prefix(), "tb_lab-1_");
+    }
+
+    #[test]
+    fn bus_names_are_validated() {
+        assert!(BusName::new("a/b").is_err());
+        assert!(BusName::new("").is_err());
+        assert!(BusName::new(&"b".repeat(33)).is_err());
+        assert!(BusName::new(&"b".repeat(32)).is_ok());
+    }
+
+    #[test]
+    fn empty_target_is_refused() {
+        let bus = BusName::new("x").unwrap();
+        assert_eq!(bus.pose_service(&Name::EMPTY), Err(NameError::Empty));
+    }
+}

@@ -1,0 +1,211 @@
+//! The bus status snapshot the fusion service publishes on `<bus>/v1/status`
+//! (latest value, about every 200 ms), read by `trackbus status` and `up`.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::name::Name;
+
+/// Most devices one status snapshot describes.
+pub const MAX_DEVICES: usize = 64;
+/// Most targets one status snapshot describes.
+pub const MAX_TARGETS: usize = 64;
+
+/// Where a device's driver is in its life.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum DeviceState {
+    /// Unused slot.
+    Unknown = 0,
+    /// A driver process for the device is on the bus but has not published yet.
+    Starting = 1,
+    /// Samples arrive at about the expected rate.
+    Streaming = 2,
+    /// No sample for more than two expected periods.
+    Stale = 3,
+    /// No driver process for the device is on the bus.
+    Gone = 4,
+}
+
+impl DeviceState {
+    /// The state for a wire value; unknown values read as `Unknown`.
+    pub fn from_u32(v: u32) -> Self {
+        match v {
+            1 => Self::Starting,
+            2 => Self::Streaming,
+            3 => Self::Stale,
+            4 => Self::Gone,
+            _ => Self::Unknown,
+        }
+    }
+
+    /// Lower-case name for tables.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Unknown => "unknown",
+            Self::Starting => "starting",
+            Self::Streaming => "streaming",
+            Self::Stale => "stale",
+            Self::Gone => "gone",
+        }
+    }
+}
+
+/// What the fusion service knows about one device.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+pub struct DeviceStatus {
+    /// Device id.
+    pub device: Name,
+    /// Pid of the newest driver process seen for the device; 0 if none.
+    pub driver_pid: u32,
+    /// [`DeviceState`] as stored.
+    pub state: u32,
+    /// Driver session currently accepted.
+    pub session: u64,
+    /// Sequence number of the newest accepted sample.
+    pub last_seq: u64,
+    /// When the newest sample arrived at the fusion service.
+    pub t_last_nanos: u64,
+    /// Samples received, all sessions.
+    pub received: u64,
+    /// Samples missing from sequence gaps (lost somewhere between the driver
+    /// and the fusion service).
+    pub dropped: u64,
+    /// Samples received but refused: NaN, non-unit quaternion, unknown kind.
+    pub rejected: u64,
+    /// Samples from an older session after a newer one took over.
+    pub superseded: u64,
+    /// Driver sessions seen after the first (restarts and swaps).
+    pub restarts: u32,
+    /// Measured sample rate over the last second, Hz.
+    pub rate_hz: f32,
+    /// Rate the lab config or the driver announces, Hz; 0 if unknown.
+    pub expected_rate_hz: f32,
+    /// Bit `i` set when sensor `i` (< 32) has published.
+    pub sensors: u32,
+    /// p50 of driver publish → fusion in over the last second, ns.
+    pub bus_p50_nanos: u64,
+    /// 1 when the device is in the lab config, 0 when it just appeared.
+    pub configured: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+impl DeviceStatus {
+    /// The state.
+    pub fn state(&self) -> DeviceState {
+        DeviceState::from_u32(self.state)
+    }
+}
+
+/// What the fusion service knows about one target.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+pub struct TargetStatus {
+    /// Target name.
+    pub target: Name,
+    /// [`crate::PoseState`] as stored.
+    pub state: u32,
+    /// [`crate::Contributors`] bits of the newest pose.
+    pub contributors: u32,
+    /// `t_sample_nanos` of the newest pose.
+    pub t_sample_nanos: u64,
+    /// Poses published.
+    pub poses: u64,
+    /// Pose rate over the last second, Hz.
+    pub rate_hz: f32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// Snapshot of the whole bus.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("trackbus::BusStatus/v1")]
+pub struct BusStatus {
+    /// When the snapshot was taken.
+    pub t_nanos: u64,
+    /// Fusion session (changes when the fusion service restarts).
+    pub fusion_session: u64,
+    /// Generation of the registration in force: +1 on each accepted reload.
+    pub registration_generation: u64,
+    /// Registration reloads refused since start.
+    pub registration_refused: u64,
+    /// Raw samples received from devices not in the status table (table full).
+    pub untracked_samples: u64,
+    /// Pid of the fusion service.
+    pub fusion_pid: u32,
+    /// Wait strategy: 0 event, 1 spin, 2 spin-then-block.
+    pub wait_strategy: u32,
+    /// Used entries of `devices`.
+    pub device_count: u32,
+    /// Used entries of `targets`.
+    pub target_count: u32,
+    /// Devices.
+    pub devices: [DeviceStatus; MAX_DEVICES],
+    /// Targets.
+    pub targets: [TargetStatus; MAX_TARGETS],
+}
+
+impl BusStatus {
+    /// An empty snapshot.
+    pub fn empty() -> Self {
+        Self {
+            t_nanos: 0,
+            fusion_session: 0,
+            registration_generation: 0,
+            registration_refused: 0,
+            untracked_samples: 0,
+            fusion_pid: 0,
+            wait_strategy: 0,
+            device_count: 0,
+            target_count: 0,
+            devices: [DeviceStatus::default(); MAX_DEVICES],
+            targets: [TargetStatus::default(); MAX_TARGETS],
+        }
+    }
+
+    /// The used device entries.
+    pub fn devices(&self) -> &[DeviceStatus] {
+        let n = usize::try_from(self.device_count).unwrap_or(usize::MAX);
+        &self.devices[..n.min(MAX_DEVICES)]
+    }
+
+    /// The used target entries.
+    pub fn targets(&self) -> &[TargetStatus] {
+        let n = usize::try_from(self.target_count).unwrap_or(usize::MAX);
+        &self.targets[..n.min(MAX_TARGETS)]
+    }
+}
+
+const _: () = assert!(core::mem::size_of::<DeviceStatus>() == 128);
+const _: () = assert!(core::mem::size_of::<TargetStatus>() == 64);
+const _: () =
+    assert!(core::mem::size_of::<BusStatus>() == 56 + 128 * MAX_DEVICES + 64 * MAX_TARGETS);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn used_entries_are_bounded() {
+        let mut s = BusStatus::empty();
+        s.device_count = 3;
+        s.target_count = 9999;
+        assert_eq!(s.devices().len(), 3);
+        assert_eq!(s.targets().len(), MAX_TARGETS);
+    }
+
+    #[test]
+    fn device_state_round_trips() {
+        for st in [
+            DeviceState::Starting,
+            DeviceState::Streaming,
+            DeviceState::Stale,
+            DeviceState::Gone,
+        ] {
+            assert_eq!(DeviceState::from_u32(st as u32), st);
+        }
+        assert_eq!(DeviceState::from_u32(42), DeviceState::Unknown);
+    }
+}
