@@ -1,0 +1,1 @@
+//! Registration solvers: pure functions over nalgebra types.
