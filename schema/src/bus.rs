@@ -6,7 +6,8 @@
 
 use core::fmt;
 
-use iceoryx2::prelude::ServiceName;
+use iceoryx2::config::Config;
+use iceoryx2::prelude::{FileName, SemanticString, ServiceName};
 
 use crate::name::{Name, NameError, validate_identifier};
 
@@ -42,6 +43,19 @@ impl BusName {
     /// never share a resource.
     pub fn file_prefix(&self) -> String {
         format!("tb_{}_", self.0)
+    }
+
+    /// The iceoryx2 configuration every process of this bus uses: the
+    /// defaults with [`BusName::file_prefix`] as `global.prefix`. Built in
+    /// code, so no process depends on (or warns about) a config file.
+    pub fn iceoryx_config(&self) -> Config {
+        let mut config = Config::default();
+        // The prefix is `tb_` + a validated identifier + `_`: always a valid
+        // file name, so the fallback is never taken.
+        if let Ok(prefix) = FileName::new(self.file_prefix().as_bytes()) {
+            config.global.prefix = prefix;
+        }
+        config
     }
 
     fn service(&self, rest: &str) -> Result<ServiceName, NameError> {

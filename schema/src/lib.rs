@@ -27,6 +27,7 @@
 pub mod bus;
 pub mod clock;
 pub mod convert;
+pub mod explain;
 pub mod name;
 pub mod pose;
 pub mod raw;

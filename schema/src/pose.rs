@@ -197,8 +197,9 @@ pub struct Pose {
     pub state: u32,
     /// [`Contributors`] bits.
     pub contributors: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Interocular distance of the user wearing this target, metres, from the
+    /// registration; 0 when the target is not a pair of glasses.
+    pub interocular_m: f32,
 }
 
 const _: () = assert!(core::mem::size_of::<Pose>() == 160);
@@ -216,7 +217,7 @@ impl Pose {
             quality: 0.0,
             state: PoseState::None as u32,
             contributors: 0,
-            reserved: 0,
+            interocular_m: 0.0,
         }
     }
 

@@ -1,0 +1,843 @@
+//! `lab.toml`: the lab — devices, targets, registration file, fusion and
+//! restart settings. Typed structs, unknown keys are errors with their line.
+//!
+//! ```toml
+//! [lab]
+//! name = "fishtank"
+//! registration = "registration.toml"   # relative to this file
+//!
+//! [devices.fastrak]
+//! driver = "fastrak"                   # runs the binary trackbus-fastrak
+//! rate_hz = 120
+//! [devices.fastrak.fastrak]            # options of that driver
+//! port = "/dev/ttyUSB0"
+//!
+//! [targets.head]
+//! device = "fastrak"
+//! sensor = 0
+//! glasses = true
+//! ```
+
+pub mod fastrak;
+pub mod marg;
+pub mod sim;
+pub mod vrpn;
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use toml::Spanned;
+use trackbus_schema::{BusName, Name, NameError};
+
+pub use fastrak::FastrakOptions;
+pub use marg::MargOptions;
+pub use sim::{Offset, SimOptions, SimSensor, Trajectory};
+pub use vrpn::VrpnOptions;
+
+/// The demo lab `trackbus up` runs when no file is given.
+pub const DEMO_LAB: &str = include_str!("demo_lab.toml");
+/// The registration that goes with [`DEMO_LAB`].
+pub const DEMO_REGISTRATION: &str = include_str!("demo_registration.toml");
+
+/// How the fusion service waits for samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WaitStrategy {
+    /// Sleep until a driver's event wakes it: no CPU while idle, ~50 µs wake-up.
+    #[default]
+    Event,
+    /// Poll the bus continuously: ~1 µs, burns a core.
+    Spin,
+    /// Poll for `spin_us` after each sample, then sleep until woken.
+    SpinThenBlock,
+}
+
+impl WaitStrategy {
+    /// Name as written in configs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Event => "event",
+            Self::Spin => "spin",
+            Self::SpinThenBlock => "spin-then-block",
+        }
+    }
+
+    /// Wire value used in [`trackbus_schema::BusStatus::wait_strategy`].
+    pub fn code(self) -> u32 {
+        match self {
+            Self::Event => 0,
+            Self::Spin => 1,
+            Self::SpinThenBlock => 2,
+        }
+    }
+}
+
+impl std::str::FromStr for WaitStrategy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "event" => Ok(Self::Event),
+            "spin" => Ok(Self::Spin),
+            "spin-then-block" => Ok(Self::SpinThenBlock),
+            other => Err(format!(
+                "unknown wait strategy {other:?}; use event, spin or spin-then-block"
+            )),
+        }
+    }
+}
+
+/// `[lab]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabSection {
+    /// A name for humans.
+    #[serde(default)]
+    pub name: Option<String>,
+    /// Bus to join when neither `--bus` nor `TRACKBUS_BUS` is given.
+    #[serde(default)]
+    pub bus: Option<String>,
+    /// Registration file, relative to the lab file.
+    #[serde(default)]
+    pub registration: Option<PathBuf>,
+}
+
+/// `[fusion]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FusionSection {
+    /// How the fusion service waits for samples.
+    #[serde(default)]
+    pub wait: WaitStrategy,
+    /// For `spin-then-block`: how long to keep polling after a sample, µs.
+    #[serde(default = "default_spin_us")]
+    pub spin_us: u64,
+    /// How many renderer processes may read one target at once.
+    #[serde(default = "default_readers")]
+    pub max_readers: usize,
+    /// Depth of each driver's queue on the raw service.
+    #[serde(default = "default_raw_queue")]
+    pub raw_queue: usize,
+    /// How often the bus status snapshot is published, ms.
+    #[serde(default = "default_status_ms")]
+    pub status_interval_ms: u64,
+    /// Devices the raw service must have room for, beyond those configured
+    /// (drivers started by hand, make-before-break swaps).
+    #[serde(default = "default_spare")]
+    pub spare_devices: usize,
+}
+
+fn default_spin_us() -> u64 {
+    200
+}
+fn default_readers() -> usize {
+    64
+}
+fn default_raw_queue() -> usize {
+    256
+}
+fn default_status_ms() -> u64 {
+    200
+}
+fn default_spare() -> usize {
+    8
+}
+
+impl Default for FusionSection {
+    fn default() -> Self {
+        Self {
+            wait: WaitStrategy::default(),
+            spin_us: default_spin_us(),
+            max_readers: default_readers(),
+            raw_queue: default_raw_queue(),
+            status_interval_ms: default_status_ms(),
+            spare_devices: default_spare(),
+        }
+    }
+}
+
+/// When the launcher restarts a process that exited.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    /// Never restart.
+    Never,
+    /// Restart when it crashed or exited with an error.
+    #[default]
+    OnFailure,
+    /// Restart whenever it exits.
+    Always,
+}
+
+/// `[restart]`: how `trackbus up` supervises its processes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RestartSection {
+    /// When to restart.
+    #[serde(default)]
+    pub policy: RestartPolicy,
+    /// First restart delay, ms; doubles on each further restart.
+    #[serde(default = "default_initial_backoff")]
+    pub initial_backoff_ms: u64,
+    /// Longest restart delay, ms.
+    #[serde(default = "default_max_backoff")]
+    pub max_backoff_ms: u64,
+    /// Give up after this many restarts within `window_s`.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+    /// Window for counting restarts, s.
+    #[serde(default = "default_window")]
+    pub window_s: u64,
+    /// How long a process gets to stop after SIGTERM before SIGKILL, ms.
+    #[serde(default = "default_stop_timeout")]
+    pub stop_timeout_ms: u64,
+}
+
+fn default_initial_backoff() -> u64 {
+    250
+}
+fn default_max_backoff() -> u64 {
+    8000
+}
+fn default_max_restarts() -> u32 {
+    5
+}
+fn default_window() -> u64 {
+    60
+}
+fn default_stop_timeout() -> u64 {
+    3000
+}
+
+impl Default for RestartSection {
+    fn default() -> Self {
+        Self {
+            policy: RestartPolicy::default(),
+            initial_backoff_ms: default_initial_backoff(),
+            max_backoff_ms: default_max_backoff(),
+            max_restarts: default_max_restarts(),
+            window_s: default_window(),
+            stop_timeout_ms: default_stop_timeout(),
+        }
+    }
+}
+
+/// The driver kinds trackbus ships; `exec` runs any other program.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DriverKind {
+    /// `trackbus-sim`: simulated tracker.
+    Sim,
+    /// `trackbus-fastrak`: Polhemus Fastrak on a serial port.
+    Fastrak,
+    /// `trackbus-marg`: MARG IMU on a serial port or HID.
+    Marg,
+    /// `trackbus-vrpn`: any VRPN tracker server.
+    Vrpn,
+    /// A program of your own, given by `command`.
+    Exec,
+}
+
+impl DriverKind {
+    /// Name as written in configs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Sim => "sim",
+            Self::Fastrak => "fastrak",
+            Self::Marg => "marg",
+            Self::Vrpn => "vrpn",
+            Self::Exec => "exec",
+        }
+    }
+
+    /// The binary the launcher runs for this kind (`exec` names its own).
+    pub fn binary(self) -> Option<&'static str> {
+        match self {
+            Self::Sim => Some("trackbus-sim"),
+            Self::Fastrak => Some("trackbus-fastrak"),
+            Self::Marg => Some("trackbus-marg"),
+            Self::Vrpn => Some("trackbus-vrpn"),
+            Self::Exec => None,
+        }
+    }
+}
+
+/// `[devices.<id>]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceConfig {
+    /// Which driver runs the device.
+    pub driver: Spanned<DriverKind>,
+    /// Sample rate the device runs at (or is expected to), Hz.
+    #[serde(default)]
+    pub rate_hz: Option<f64>,
+    /// Tracking system whose registration applies (default: the device id).
+    #[serde(default)]
+    pub system: Option<String>,
+    /// For `driver = "exec"`: the program to run.
+    #[serde(default)]
+    pub command: Option<PathBuf>,
+    /// For `driver = "exec"`: extra arguments before the standard ones.
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// Set false to keep the device in the file without running it.
+    #[serde(default = "default_true")]
+    pub enabled: bool,
+    /// Options of `driver = "sim"`.
+    #[serde(default)]
+    pub sim: Option<Spanned<SimOptions>>,
+    /// Options of `driver = "fastrak"`.
+    #[serde(default)]
+    pub fastrak: Option<Spanned<FastrakOptions>>,
+    /// Options of `driver = "marg"`.
+    #[serde(default)]
+    pub marg: Option<Spanned<MargOptions>>,
+    /// Options of `driver = "vrpn"`.
+    #[serde(default)]
+    pub vrpn: Option<Spanned<VrpnOptions>>,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+impl DeviceConfig {
+    /// The driver kind.
+    pub fn kind(&self) -> DriverKind {
+        *self.driver.get_ref()
+    }
+
+    /// Options of the sim driver (defaults when the table is absent).
+    pub fn sim_options(&self) -> SimOptions {
+        self.sim.as_ref().map(|s| s.get_ref().clone()).unwrap_or_default()
+    }
+
+    /// The tracking system name.
+    pub fn system_or<'a>(&'a self, id: &'a str) -> &'a str {
+        self.system.as_deref().unwrap_or(id)
+    }
+
+    /// Option tables present, with the driver each belongs to and its span.
+    fn option_tables(&self) -> Vec<(DriverKind, std::ops::Range<usize>)> {
+        let mut v = Vec::new();
+        if let Some(s) = &self.sim {
+            v.push((DriverKind::Sim, s.span()));
+        }
+        if let Some(s) = &self.fastrak {
+            v.push((DriverKind::Fastrak, s.span()));
+        }
+        if let Some(s) = &self.marg {
+            v.push((DriverKind::Marg, s.span()));
+        }
+        if let Some(s) = &self.vrpn {
+            v.push((DriverKind::Vrpn, s.span()));
+        }
+        v
+    }
+
+    /// Problems in the driver's own options.
+    fn option_problems(&self) -> Vec<String> {
+        match self.kind() {
+            DriverKind::Sim => self.sim_options().problems(),
+            DriverKind::Fastrak => match &self.fastrak {
+                Some(o) => o.get_ref().problems(),
+                None => vec!["needs a [devices.<id>.fastrak] table with at least `port`".into()],
+            },
+            DriverKind::Marg => match &self.marg {
+                Some(o) => o.get_ref().problems(),
+                None => vec!["needs a [devices.<id>.marg] table".into()],
+            },
+            DriverKind::Vrpn => match &self.vrpn {
+                Some(o) => o.get_ref().problems(),
+                None => vec!["needs a [devices.<id>.vrpn] table with at least `tracker`".into()],
+            },
+            DriverKind::Exec => {
+                if self.command.is_none() {
+                    vec!["driver = \"exec\" needs `command`".into()]
+                } else {
+                    Vec::new()
+                }
+            }
+        }
+    }
+}
+
+/// `[targets.<name>]`: a tracked object the fusion service publishes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetConfig {
+    /// Device whose samples feed the target.
+    pub device: Spanned<String>,
+    /// Sensor of that device.
+    #[serde(default)]
+    pub sensor: u16,
+    /// The target is a pair of tracked glasses: poses carry the
+    /// interocular distance and readers can ask for eye positions.
+    #[serde(default)]
+    pub glasses: bool,
+    /// Offset from the sensor to the target used when `registration.toml` has
+    /// none for this target (a stylus tip, a fixed mount).
+    #[serde(default)]
+    pub offset: Option<Offset>,
+    /// The target is stale after this many expected sample periods without
+    /// a sample.
+    #[serde(default = "default_stale_periods")]
+    pub stale_after_periods: f64,
+    /// A stale target is lost after this long, ms.
+    #[serde(default = "default_lost_ms")]
+    pub lost_after_ms: u64,
+    /// Smoothing of the velocity estimate: weight of the newest finite
+    /// difference, 0 < a ≤ 1 (1 = no smoothing).
+    #[serde(default = "default_velocity_smoothing")]
+    pub velocity_smoothing: f64,
+}
+
+fn default_stale_periods() -> f64 {
+    2.0
+}
+fn default_lost_ms() -> u64 {
+    1000
+}
+fn default_velocity_smoothing() -> f64 {
+    0.5
+}
+
+/// The lab file as written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LabDoc {
+    #[serde(default)]
+    lab: LabSection,
+    #[serde(default)]
+    fusion: FusionSection,
+    #[serde(default)]
+    restart: RestartSection,
+    #[serde(default)]
+    devices: BTreeMap<String, DeviceConfig>,
+    #[serde(default)]
+    targets: BTreeMap<String, TargetConfig>,
+}
+
+/// A device of a validated lab.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Device {
+    /// Device id.
+    pub id: Name,
+    /// Its configuration.
+    pub config: DeviceConfig,
+}
+
+impl Device {
+    /// Expected period, ns, if the rate is known.
+    pub fn period_nanos(&self) -> Option<u64> {
+        self.config
+            .rate_hz
+            .filter(|r| *r > 0.0)
+            .map(|r| (1e9 / r).round() as u64)
+    }
+}
+
+/// A target of a validated lab.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Target {
+    /// Target name.
+    pub name: Name,
+    /// Device id feeding it.
+    pub device: Name,
+    /// Its configuration.
+    pub config: TargetConfig,
+}
+
+/// A validated lab.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lab {
+    /// The file it came from (`None` for the embedded demo).
+    pub path: Option<PathBuf>,
+    /// The text it was parsed from, kept for recordings.
+    pub text: String,
+    /// `[lab]`.
+    pub lab: LabSection,
+    /// `[fusion]`.
+    pub fusion: FusionSection,
+    /// `[restart]`.
+    pub restart: RestartSection,
+    /// Devices, in id order.
+    pub devices: Vec<Device>,
+    /// Targets, in name order.
+    pub targets: Vec<Target>,
+}
+
+/// What is wrong with a lab file whose syntax is fine.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LabProblem {
+    /// A device id or target name is not a valid identifier.
+    #[error("{what} {name:?} is not a valid name: {source}")]
+    BadName {
+        /// `device` or `target`.
+        what: &'static str,
+        /// The name.
+        name: String,
+        /// Why.
+        #[source]
+        source: NameError,
+    },
+    /// `[lab] bus` is not a valid bus name.
+    #[error("bus {name:?} is not a valid bus name: {source}")]
+    BadBus {
+        /// The name.
+        name: String,
+        /// Why.
+        #[source]
+        source: NameError,
+    },
+    /// A target names a device that does not exist.
+    #[error("target {target:?} uses device {device:?}, which is not in [devices] (known: {known})")]
+    UnknownDevice {
+        /// The target.
+        target: String,
+        /// The device it names.
+        device: String,
+        /// The devices that exist.
+        known: String,
+    },
+    /// A device carries options for another driver.
+    #[error("device {device:?} has driver = {driver:?} but a [devices.{device}.{table}] table; rename the table or change the driver")]
+    OptionsForOtherDriver {
+        /// The device.
+        device: String,
+        /// Its driver.
+        driver: &'static str,
+        /// The table found.
+        table: &'static str,
+    },
+    /// A driver's options are not usable.
+    #[error("device {device:?}: {message}")]
+    Options {
+        /// The device.
+        device: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A number is out of its range.
+    #[error("{key} = {value} is out of range: {expected}")]
+    OutOfRange {
+        /// The key.
+        key: String,
+        /// The value.
+        value: f64,
+        /// The range.
+        expected: &'static str,
+    },
+    /// Too many devices or targets for the status table.
+    #[error("{count} {what} configured; at most {max} are supported")]
+    TooMany {
+        /// `devices` or `targets`.
+        what: &'static str,
+        /// How many.
+        count: usize,
+        /// The limit.
+        max: usize,
+    },
+}
+
+/// Why a lab cannot be used. Nothing was started when this is returned.
+#[derive(Debug, thiserror::Error)]
+pub enum LabError {
+    /// The file cannot be read.
+    #[error("cannot read lab file {path}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML, or has an unknown key or a wrong type
+    /// (the cause names the line and column).
+    #[error("{path} is not a valid lab file")]
+    Syntax {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message with line, column and the offending key.
+        #[source]
+        source: Box<toml::de::Error>,
+    },
+    /// The file parses but describes an impossible lab.
+    #[error("{}: {problem}", Located { path, line })]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line of the offending entry, when known.
+        line: Option<usize>,
+        /// What is wrong.
+        problem: LabProblem,
+    },
+}
+
+struct Located<'a> {
+    path: &'a Path,
+    line: &'a Option<usize>,
+}
+
+impl fmt::Display for Located<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.line {
+            Some(l) => write!(f, "{}, line {l}", self.path.display()),
+            None => write!(f, "{}", self.path.display()),
+        }
+    }
+}
+
+/// 1-based line of byte offset `at` in `text`.
+pub fn line_of(text: &str, at: usize) -> usize {
+    text.as_bytes()[..at.min(text.len())]
+        .iter()
+        .filter(|b| **b == b'\n')
+        .count()
+        + 1
+}
+
+impl Lab {
+    /// Reads and validates a lab file.
+    pub fn load(path: &Path) -> Result<Self, LabError> {
+        let text = std::fs::read_to_string(path).map_err(|source| LabError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, Some(path))
+    }
+
+    /// The embedded demo lab.
+    pub fn demo() -> Result<Self, LabError> {
+        Self::parse(DEMO_LAB, None)
+    }
+
+    /// Parses and validates lab text; `path` is where it came from.
+    pub fn parse(text: &str, path: Option<&Path>) -> Result<Self, LabError> {
+        let shown = path
+            .map(Path::to_owned)
+            .unwrap_or_else(|| PathBuf::from("<embedded demo lab>"));
+        let doc: LabDoc = toml::from_str(text).map_err(|source| LabError::Syntax {
+            path: shown.clone(),
+            source: Box::new(source),
+        })?;
+        let invalid = |span: Option<std::ops::Range<usize>>, problem| LabError::Invalid {
+            path: shown.clone(),
+            line: span.map(|s| line_of(text, s.start)),
+            problem,
+        };
+
+        if let Some(bus) = &doc.lab.bus {
+            BusName::new(bus).map_err(|source| {
+                invalid(
+                    None,
+                    LabProblem::BadBus {
+                        name: bus.clone(),
+                        source,
+                    },
+                )
+            })?;
+        }
+        let f = &doc.fusion;
+        if f.max_readers == 0 || f.max_readers > 1024 {
+            return Err(invalid(
+                None,
+                LabProblem::OutOfRange {
+                    key: "fusion.max_readers".into(),
+                    value: f.max_readers as f64,
+                    expected: "1 to 1024",
+                },
+            ));
+        }
+        if f.raw_queue == 0 || f.raw_queue > 65536 {
+            return Err(invalid(
+                None,
+                LabProblem::OutOfRange {
+                    key: "fusion.raw_queue".into(),
+                    value: f.raw_queue as f64,
+                    expected: "1 to 65536",
+                },
+            ));
+        }
+        if doc.devices.len() > trackbus_schema::MAX_DEVICES {
+            return Err(invalid(
+                None,
+                LabProblem::TooMany {
+                    what: "devices",
+                    count: doc.devices.len(),
+                    max: trackbus_schema::MAX_DEVICES,
+                },
+            ));
+        }
+        if doc.targets.len() > trackbus_schema::MAX_TARGETS {
+            return Err(invalid(
+                None,
+                LabProblem::TooMany {
+                    what: "targets",
+                    count: doc.targets.len(),
+                    max: trackbus_schema::MAX_TARGETS,
+                },
+            ));
+        }
+
+        let mut devices = Vec::new();
+        for (id, config) in &doc.devices {
+            let span = Some(config.driver.span());
+            let name = Name::new(id).map_err(|source| {
+                invalid(
+                    span.clone(),
+                    LabProblem::BadName {
+                        what: "device",
+                        name: id.clone(),
+                        source,
+                    },
+                )
+            })?;
+            let kind = config.kind();
+            for (table, tspan) in config.option_tables() {
+                if table != kind {
+                    return Err(invalid(
+                        Some(tspan),
+                        LabProblem::OptionsForOtherDriver {
+                            device: id.clone(),
+                            driver: kind.as_str(),
+                            table: table.as_str(),
+                        },
+                    ));
+                }
+            }
+            if let Some(rate) = config.rate_hz
+                && !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0)
+            {
+                return Err(invalid(
+                    span,
+                    LabProblem::OutOfRange {
+                        key: format!("devices.{id}.rate_hz"),
+                        value: rate,
+                        expected: "more than 0 and at most 10000 Hz",
+                    },
+                ));
+            }
+            if let Some(message) = config.option_problems().into_iter().next() {
+                return Err(invalid(
+                    span,
+                    LabProblem::Options {
+                        device: id.clone(),
+                        message,
+                    },
+                ));
+            }
+            devices.push(Device {
+                id: name,
+                config: config.clone(),
+            });
+        }
+
+        let mut targets = Vec::new();
+        for (name, config) in &doc.targets {
+            let span = Some(config.device.span());
+            let tname = Name::new(name).map_err(|source| {
+                invalid(
+                    span.clone(),
+                    LabProblem::BadName {
+                        what: "target",
+                        name: name.clone(),
+                        source,
+                    },
+                )
+            })?;
+            let dev = config.device.get_ref();
+            let Some(device) = devices.iter().find(|d| d.id.as_str() == dev) else {
+                let known = doc.devices.keys().cloned().collect::<Vec<_>>().join(", ");
+                return Err(invalid(
+                    span,
+                    LabProblem::UnknownDevice {
+                        target: name.clone(),
+                        device: dev.clone(),
+                        known: if known.is_empty() {
+                            "none".into()
+                        } else {
+                            known
+                        },
+                    },
+                ));
+            };
+            let a = config.velocity_smoothing;
+            if !(a > 0.0 && a <= 1.0) {
+                return Err(invalid(
+                    span,
+                    LabProblem::OutOfRange {
+                        key: format!("targets.{name}.velocity_smoothing"),
+                        value: a,
+                        expected: "more than 0 and at most 1",
+                    },
+                ));
+            }
+            let p = config.stale_after_periods;
+            if !(p.is_finite() && p >= 1.0) {
+                return Err(invalid(
+                    span,
+                    LabProblem::OutOfRange {
+                        key: format!("targets.{name}.stale_after_periods"),
+                        value: p,
+                        expected: "at least 1",
+                    },
+                ));
+            }
+            targets.push(Target {
+                name: tname,
+                device: device.id,
+                config: config.clone(),
+            });
+        }
+
+        Ok(Self {
+            path: path.map(Path::to_owned),
+            text: text.to_owned(),
+            lab: doc.lab,
+            fusion: doc.fusion,
+            restart: doc.restart,
+            devices,
+            targets,
+        })
+    }
+
+    /// The device with id `id`.
+    pub fn device(&self, id: &str) -> Option<&Device> {
+        self.devices.iter().find(|d| d.id.as_str() == id)
+    }
+
+    /// Directory relative paths in the file are resolved against.
+    pub fn base_dir(&self) -> PathBuf {
+        self.path
+            .as_deref()
+            .and_then(Path::parent)
+            .filter(|p| !p.as_os_str().is_empty())
+            .map(Path::to_owned)
+            .unwrap_or_else(|| PathBuf::from("."))
+    }
+
+    /// `path` resolved against the lab file's directory.
+    pub fn resolve(&self, path: &Path) -> PathBuf {
+        if path.is_absolute() {
+            path.to_owned()
+        } else {
+            self.base_dir().join(path)
+        }
+    }
+
+    /// The registration file, resolved; default `registration.toml` beside
+    /// the lab file.
+    pub fn registration_path(&self) -> PathBuf {
+        self.resolve(
+            self.lab
+                .registration
+                .as_deref()
+                .unwrap_or(Path::new("registration.toml")),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,242 @@
+//! `[devices.<id>.sim]`: options of the simulated tracker (`driver = "sim"`).
+
+use std::path::PathBuf;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// A rigid transform written as a translation and three angles.
+///
+/// `rotation_deg = [rx, ry, rz]` is applied as `Rz · Ry · Rx` (roll about x
+/// first, then pitch about y, then yaw about z, all about fixed axes).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Offset {
+    /// Translation, metres.
+    #[serde(default)]
+    pub translation_m: [f64; 3],
+    /// Rotation angles, degrees.
+    #[serde(default)]
+    pub rotation_deg: [f64; 3],
+}
+
+impl Offset {
+    /// The transform.
+    pub fn isometry(&self) -> Isometry3<f64> {
+        let [rx, ry, rz] = self.rotation_deg.map(f64::to_radians);
+        Isometry3::from_parts(
+            Translation3::from(Vector3::from(self.translation_m)),
+            UnitQuaternion::from_euler_angles(rx, ry, rz),
+        )
+    }
+
+    /// True when every number is finite.
+    pub fn is_finite(&self) -> bool {
+        self.translation_m
+            .iter()
+            .chain(&self.rotation_deg)
+            .all(|v| v.is_finite())
+    }
+}
+
+/// The path a simulated sensor's body follows, in display coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Trajectory {
+    /// Stays at `center_m` with orientation `rotation_deg`.
+    Static,
+    /// A circle of `radius_m` in the screen-parallel (x-y) plane around
+    /// `center_m`, one turn per `period_s`, turning about z as it goes.
+    Circle,
+    /// A figure-eight (1:2 Lissajous) in the x-y plane with `radius_m`
+    /// half-width, one loop per `period_s`, nodding and turning as it goes.
+    #[default]
+    FigureEight,
+    /// A bounded random walk around `center_m` (an Ornstein–Uhlenbeck process
+    /// with `radius_m` spread and `period_s` correlation time).
+    RandomWalk,
+    /// Poses scripted in the CSV file `csv`: `t_s,x_m,y_m,z_m,qw,qx,qy,qz`
+    /// per line, interpolated, repeated after the last row.
+    Csv,
+    /// Held still at `center_m` by a simulated person: hand tremor of
+    /// `tremor_m` at 8–12 Hz plus a constant placement error (`hold_error_m`,
+    /// `hold_error_deg`). The "pose me" scenario of registration.
+    Hold,
+}
+
+/// One simulated sensor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimSensor {
+    /// Path of the tracked body.
+    #[serde(default)]
+    pub trajectory: Trajectory,
+    /// Centre of the path in display coordinates, metres.
+    #[serde(default = "default_center")]
+    pub center_m: [f64; 3],
+    /// Size of the path, metres.
+    #[serde(default = "default_radius")]
+    pub radius_m: f64,
+    /// Time for one loop (or correlation time of the random walk), seconds.
+    #[serde(default = "default_period")]
+    pub period_s: f64,
+    /// Phase along the path, degrees.
+    #[serde(default)]
+    pub phase_deg: f64,
+    /// Base orientation of the body, `[rx, ry, rz]` degrees as in [`Offset`].
+    #[serde(default)]
+    pub rotation_deg: [f64; 3],
+    /// Script for `trajectory = "csv"`; relative paths are relative to the lab file.
+    #[serde(default)]
+    pub csv: Option<PathBuf>,
+    /// Where the sensor sits on the body: `sensor_from_target`, the same
+    /// meaning as a target offset in `registration.toml`. The ground truth is
+    /// the body's pose; the tracker measures the sensor's.
+    #[serde(default)]
+    pub mount: Offset,
+    /// Hand tremor amplitude for `trajectory = "hold"`, metres.
+    #[serde(default = "default_tremor")]
+    pub tremor_m: f64,
+    /// Constant placement error for `trajectory = "hold"`, metres.
+    #[serde(default)]
+    pub hold_error_m: [f64; 3],
+    /// Constant misalignment for `trajectory = "hold"`, degrees.
+    #[serde(default)]
+    pub hold_error_deg: [f64; 3],
+}
+
+fn default_center() -> [f64; 3] {
+    [0.0, 0.0, 0.5]
+}
+fn default_radius() -> f64 {
+    0.15
+}
+fn default_period() -> f64 {
+    4.0
+}
+fn default_tremor() -> f64 {
+    0.0005
+}
+
+impl Default for SimSensor {
+    fn default() -> Self {
+        Self {
+            trajectory: Trajectory::default(),
+            center_m: default_center(),
+            radius_m: default_radius(),
+            period_s: default_period(),
+            phase_deg: 0.0,
+            rotation_deg: [0.0; 3],
+            csv: None,
+            mount: Offset::default(),
+            tremor_m: default_tremor(),
+            hold_error_m: [0.0; 3],
+            hold_error_deg: [0.0; 3],
+        }
+    }
+}
+
+/// Options of a simulated tracker: a model of a real 6-DOF tracker with its
+/// own frame, noise, quantisation, dropouts and latency.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimOptions {
+    /// The sensors; sensor `i` is entry `i`. Default: one figure-eight.
+    #[serde(default = "default_sensors")]
+    pub sensors: Vec<SimSensor>,
+    /// Where the simulated tracker's own frame is: `tracker_from_display`.
+    /// Registration has to find the inverse of this.
+    #[serde(default)]
+    pub tracker_from_display: Offset,
+    /// Standard deviation of Gaussian position noise per axis, metres.
+    #[serde(default)]
+    pub position_noise_m: f64,
+    /// Standard deviation of Gaussian orientation noise, degrees.
+    #[serde(default)]
+    pub orientation_noise_deg: f64,
+    /// Position quantisation step, metres (0 = none).
+    #[serde(default)]
+    pub quantization_m: f64,
+    /// Probability that a sample is lost between device and driver (its
+    /// sequence number is used up, so the fusion service counts the gap).
+    #[serde(default)]
+    pub dropout: f64,
+    /// Device latency: each sample describes the body this long before it is
+    /// read, milliseconds.
+    #[serde(default)]
+    pub latency_ms: f64,
+    /// Random seed; 0 picks one from the clock.
+    #[serde(default)]
+    pub seed: u64,
+    /// Fault injection: every Nth sample carries NaN in its position (0 = never).
+    #[serde(default)]
+    pub nan_every: u64,
+    /// Fault injection: every Nth sample carries a quaternion of norm 2 (0 = never).
+    #[serde(default)]
+    pub non_unit_every: u64,
+}
+
+fn default_sensors() -> Vec<SimSensor> {
+    vec![SimSensor::default()]
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        Self {
+            sensors: default_sensors(),
+            tracker_from_display: Offset::default(),
+            position_noise_m: 0.0,
+            orientation_noise_deg: 0.0,
+            quantization_m: 0.0,
+            dropout: 0.0,
+            latency_ms: 0.0,
+            seed: 0,
+            nan_every: 0,
+            non_unit_every: 0,
+        }
+    }
+}
+
+impl SimOptions {
+    /// Problems a parser cannot see, described for the user.
+    pub fn problems(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if self.sensors.is_empty() {
+            out.push("sensors is empty; give at least one sensor".to_owned());
+        }
+        if self.sensors.len() > 32 {
+            out.push(format!("{} sensors; at most 32 are supported", self.sensors.len()));
+        }
+        for (name, v) in [
+            ("position_noise_m", self.position_noise_m),
+            ("orientation_noise_deg", self.orientation_noise_deg),
+            ("quantization_m", self.quantization_m),
+            ("latency_ms", self.latency_ms),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                out.push(format!("{name} = {v} must be a finite number >= 0"));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.dropout) {
+            out.push(format!("dropout = {} must be between 0 and 1", self.dropout));
+        }
+        if !self.tracker_from_display.is_finite() {
+            out.push("tracker_from_display holds a non-finite number".to_owned());
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            if !(s.period_s.is_finite() && s.period_s > 0.0) {
+                out.push(format!("sensors[{i}].period_s = {} must be > 0", s.period_s));
+            }
+            if !(s.radius_m.is_finite() && s.radius_m >= 0.0) {
+                out.push(format!("sensors[{i}].radius_m = {} must be >= 0", s.radius_m));
+            }
+            if s.trajectory == Trajectory::Csv && s.csv.is_none() {
+                out.push(format!("sensors[{i}] has trajectory = \"csv\" but no csv file"));
+            }
+            if !s.mount.is_finite() {
+                out.push(format!("sensors[{i}].mount holds a non-finite number"));
+            }
+        }
+        out
+    }
+}

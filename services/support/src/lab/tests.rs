@@ -1,0 +1,97 @@
+use super::*;
+
+fn err_text(e: &LabError) -> String {
+    let mut s = e.to_string();
+    let mut src = std::error::Error::source(e);
+    while let Some(c) = src {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        src = c.source();
+    }
+    s
+}
+
+#[test]
+fn demo_lab_is_valid() {
+    let lab = Lab::demo().unwrap();
+    assert_eq!(lab.devices.len(), 3);
+    assert_eq!(lab.targets.len(), 3);
+    let head = lab.targets.iter().find(|t| t.name.as_str() == "head").unwrap();
+    assert!(head.config.glasses);
+    assert_eq!(head.device.as_str(), "head-tracker");
+    assert_eq!(lab.device("head-tracker").unwrap().period_nanos(), Some(4_166_667));
+    assert!(DEMO_REGISTRATION.contains("[systems.head-tracker]"));
+}
+
+
+#[test]
+fn unknown_key_names_key_and_line() {
+    let text = "[lab]\nname = \"x\"\n\n[devices.a]\ndriver = \"sim\"\nrate = 100\n";
+    let e = Lab::parse(text, Some(Path::new("lab.toml"))).unwrap_err();
+    let msg = err_text(&e);
+    assert!(matches!(e, LabError::Syntax { .. }));
+    assert!(msg.contains("line 6"), "{msg}");
+    assert!(msg.contains("rate"), "{msg}");
+    assert!(msg.contains("lab.toml"), "{msg}");
+}
+
+#[test]
+fn unknown_key_in_driver_options_names_line() {
+    let text = "[devices.a]\ndriver = \"sim\"\n[devices.a.sim]\nposition_noise = 0.1\n";
+    let e = Lab::parse(text, Some(Path::new("lab.toml"))).unwrap_err();
+    let msg = err_text(&e);
+    assert!(msg.contains("line 4"), "{msg}");
+    assert!(msg.contains("position_noise"), "{msg}");
+}
+
+#[test]
+fn target_with_unknown_device_names_line_and_known_devices() {
+    let text = "[devices.a]\ndriver = \"sim\"\n\n[targets.t]\ndevice = \"b\"\n";
+    let e = Lab::parse(text, Some(Path::new("lab.toml"))).unwrap_err();
+    let msg = err_text(&e);
+    assert!(
+        matches!(&e, LabError::Invalid { line: Some(5), problem: LabProblem::UnknownDevice { .. }, .. }),
+        "{msg}"
+    );
+    assert!(msg.contains("known: a"), "{msg}");
+    assert!(msg.contains("lab.toml, line 5"), "{msg}");
+}
+
+#[test]
+fn options_for_another_driver_are_refused() {
+    let text = "[devices.a]\ndriver = \"fastrak\"\n[devices.a.sim]\nseed = 1\n";
+    let e = Lab::parse(text, None).unwrap_err();
+    assert!(
+        matches!(&e, LabError::Invalid { problem: LabProblem::OptionsForOtherDriver { table: "sim", .. }, .. }),
+        "{}",
+        err_text(&e)
+    );
+}
+
+#[test]
+fn bad_values_are_refused() {
+    for (text, needle) in [
+        ("[devices.a]\ndriver = \"sim\"\nrate_hz = 0\n", "rate_hz"),
+        ("[devices.a]\ndriver = \"sim\"\nrate_hz = 1e9\n", "rate_hz"),
+        ("[devices.a]\ndriver = \"warp\"\n", "warp"),
+        ("[devices.\"a b\"]\ndriver = \"sim\"\n", "not a valid name"),
+        ("[devices.a]\ndriver = \"sim\"\n[devices.a.sim]\ndropout = 2\n", "dropout"),
+        ("[devices.a]\ndriver = \"exec\"\n", "command"),
+        ("[lab]\nbus = \"a/b\"\n", "bus"),
+        ("[fusion]\nwait = \"sometimes\"\n", "sometimes"),
+        ("[devices.a]\ndriver = \"sim\"\n[targets.t]\ndevice = \"a\"\nvelocity_smoothing = 0\n", "velocity_smoothing"),
+    ] {
+        let e = Lab::parse(text, None).unwrap_err();
+        let msg = err_text(&e);
+        assert!(msg.contains(needle), "{needle}: {msg}");
+    }
+}
+
+#[test]
+fn paths_resolve_against_the_lab_file() {
+    let text = "[lab]\nregistration = \"reg/r.toml\"\n";
+    let lab = Lab::parse(text, Some(Path::new("/labs/one/lab.toml"))).unwrap();
+    assert_eq!(lab.registration_path(), PathBuf::from("/labs/one/reg/r.toml"));
+    let lab = Lab::parse("", Some(Path::new("lab.toml"))).unwrap();
+    assert_eq!(lab.registration_path(), PathBuf::from("./registration.toml"));
+}

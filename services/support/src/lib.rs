@@ -1,0 +1,24 @@
+//! What every trackbus driver and service shares.
+//!
+//! - [`lab`]: `lab.toml`, typed and validated (unknown keys are errors with
+//!   their line);
+//! - [`publish`]: joining the bus and the raw-sample publisher that numbers,
+//!   stamps and sends every sample;
+//! - [`cli`]: the standard options (`--bus`, `--device-id`, `--rate`, `--config`);
+//! - [`logging`]: tracing on stderr, text or JSON, iceoryx2's log routed in;
+//! - [`shutdown`]: clean stop on Ctrl-C and SIGTERM;
+//! - [`summary`]: the one line per second a process logs.
+
+pub mod cli;
+pub mod lab;
+pub mod logging;
+pub mod publish;
+pub mod shutdown;
+pub mod summary;
+
+pub use cli::{BusArgs, DriverArgs, DriverSetup, SetupError};
+pub use lab::{DriverKind, Lab, LabError, WaitStrategy};
+pub use logging::LogFormat;
+pub use publish::{RawPublisher, Stamps, driver_node_name, join};
+pub use shutdown::Shutdown;
+pub use summary::Summary;

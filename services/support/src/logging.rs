@@ -1,0 +1,62 @@
+//! Tracing setup for trackbus binaries. Libraries only use `tracing`.
+
+use std::io::IsTerminal;
+
+use tracing::Span;
+use tracing_subscriber::EnvFilter;
+
+/// Environment variable selecting the log format (`text` or `json`); the
+/// launcher sets `json` for the processes it runs.
+pub const LOG_FORMAT_ENV: &str = "TRACKBUS_LOG_FORMAT";
+/// Environment variable with a tracing filter (`info`, `debug`,
+/// `trackbus_fusion=debug`, ...); `RUST_LOG` is read when it is not set.
+pub const LOG_FILTER_ENV: &str = "TRACKBUS_LOG";
+
+/// How log lines look.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines on stderr.
+    #[default]
+    Text,
+    /// One JSON object per line on stderr.
+    Json,
+}
+
+impl LogFormat {
+    /// The format named by [`LOG_FORMAT_ENV`], or text.
+    pub fn from_env() -> Self {
+        match std::env::var(LOG_FORMAT_ENV).as_deref() {
+            Ok("json") => Self::Json,
+            _ => Self::Text,
+        }
+    }
+}
+
+/// Installs the tracing subscriber on stderr, routes iceoryx2's own log into
+/// it (warnings and worse only) and returns the process's root span, to be
+/// entered by `main`.
+pub fn init(service: &'static str, device_id: Option<&str>, format: LogFormat) -> Span {
+    let filter = std::env::var(LOG_FILTER_ENV)
+        .ok()
+        .or_else(|| std::env::var("RUST_LOG").ok())
+        .unwrap_or_else(|| "info".to_owned());
+    let filter = EnvFilter::try_new(format!("{filter},iceoryx2_bb_loggers=warn"))
+        .unwrap_or_else(|_| EnvFilter::new("info,iceoryx2_bb_loggers=warn"));
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false);
+    let _ = match format {
+        LogFormat::Json => builder.json().flatten_event(true).try_init(),
+        LogFormat::Text => builder
+            .with_ansi(std::io::stderr().is_terminal())
+            .compact()
+            .try_init(),
+    };
+    let pid = std::process::id();
+    match device_id {
+        Some(d) => tracing::info_span!("trackbus", service, device_id = d, pid),
+        None => tracing::info_span!("trackbus", service, pid),
+    }
+}

@@ -1,0 +1,328 @@
+//! Joining the bus and publishing raw samples with their stamps.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::Node;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::prelude::{NodeBuilder, NodeName, SignalHandlingMode};
+use iceoryx2::service::Service;
+use iceoryx2::service::builder::event::EventOpenError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
+use trackbus_schema::{BusName, ClockDomain, Name, RawHeader, RawSample, explain, now_nanos};
+
+use crate::shutdown::Shutdown;
+
+/// Why a process cannot join a bus.
+#[derive(Debug, thiserror::Error)]
+pub enum JoinError {
+    /// iceoryx2 could not create a node (permissions, full disk).
+    #[error("cannot join bus {bus}: iceoryx2 node creation failed ({detail}); all processes of a bus must run as the same user")]
+    Node {
+        /// The bus.
+        bus: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+}
+
+/// Creates this process's node on `bus`, named `node_name` (for example
+/// `driver/<device>`), with iceoryx2's own signal handling off: trackbus
+/// processes handle SIGINT/SIGTERM through [`Shutdown`].
+pub fn join<S: Service>(bus: &BusName, node_name: &str) -> Result<Node<S>, JoinError> {
+    let fail = |detail: String| JoinError::Node {
+        bus: bus.to_string(),
+        detail,
+    };
+    let name = NodeName::new(node_name).map_err(|e| fail(format!("{e:?}")))?;
+    NodeBuilder::new()
+        .name(&name)
+        .config(&bus.iceoryx_config())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<S>()
+        .map_err(|e| fail(format!("{e:?}")))
+}
+
+/// The node name of the driver for `device`.
+pub fn driver_node_name(device: &Name) -> String {
+    format!("driver/{device}")
+}
+
+/// Why a driver cannot publish on the raw service.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenRawError {
+    /// The raw service exists but cannot be opened.
+    #[error("cannot open {service}: {hint}")]
+    Open {
+        /// The service.
+        service: String,
+        /// What it means.
+        hint: &'static str,
+        /// iceoryx2's error.
+        #[source]
+        source: PublishSubscribeOpenError,
+    },
+    /// The raw event service cannot be opened.
+    #[error("cannot open the event service {service}: {hint}")]
+    Event {
+        /// The service.
+        service: String,
+        /// What it means.
+        hint: &'static str,
+        /// iceoryx2's error.
+        #[source]
+        source: EventOpenError,
+    },
+    /// No more publishers fit on the raw service.
+    #[error("{service} has no room for another driver even after cleaning dead ones; raise [fusion] spare_devices in lab.toml and restart the fusion service")]
+    Full {
+        /// The service.
+        service: String,
+    },
+    /// The publisher or notifier could not be created.
+    #[error("cannot create a publisher on {service}: {detail}")]
+    Port {
+        /// The service.
+        service: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// A stop was requested while waiting for the fusion service.
+    #[error("stopped while waiting for the fusion service")]
+    Stopped,
+}
+
+/// Why one sample could not be published. The sample is lost, but its
+/// sequence number was used, so the fusion service counts the loss.
+#[derive(Debug, thiserror::Error)]
+pub enum PublishError {
+    /// No shared-memory chunk was free.
+    #[error("cannot loan a sample: {0}")]
+    Loan(String),
+    /// Delivery failed.
+    #[error("cannot send a sample: {0}")]
+    Send(String),
+}
+
+/// The stamps a driver knows when it has a sample in hand.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Stamps {
+    /// Best estimate of the physical measurement time.
+    pub t_sample_nanos: u64,
+    /// When the bytes arrived at the driver.
+    pub t_read_nanos: u64,
+    /// Estimated wire transit time, ns.
+    pub transit_nanos: u64,
+    /// The device's own clock for the sample, ns (0 if none).
+    pub t_device_nanos: u64,
+}
+
+impl Stamps {
+    /// Stamps for a sample measured and read just now.
+    pub fn now() -> Self {
+        let t = now_nanos();
+        Self {
+            t_sample_nanos: t,
+            t_read_nanos: t,
+            transit_nanos: 0,
+            t_device_nanos: 0,
+        }
+    }
+}
+
+/// Counters of a [`RawPublisher`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PublishCounters {
+    /// Samples handed to the bus.
+    pub published: u64,
+    /// Samples that could not be handed to the bus.
+    pub failed: u64,
+    /// Sequence numbers skipped on purpose (samples lost before the driver).
+    pub skipped: u64,
+}
+
+/// A driver's publisher on `<bus>/v1/raw`: numbers and stamps every sample,
+/// and wakes the fusion service.
+pub struct RawPublisher<S: Service> {
+    publisher: Publisher<S, RawSample, RawHeader>,
+    notifier: Notifier<S>,
+    template: RawHeader,
+    counters: PublishCounters,
+}
+
+impl<S: Service> std::fmt::Debug for RawPublisher<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RawPublisher")
+            .field("device", &self.template.device)
+            .field("session", &self.template.session)
+            .field("seq", &self.template.seq)
+            .field("counters", &self.counters)
+            .finish()
+    }
+}
+
+impl<S: Service> RawPublisher<S> {
+    /// Opens the raw service of `bus` for `device`. The fusion service creates
+    /// it; when it does not exist yet this waits (saying so once) until it
+    /// does or `shutdown` is triggered.
+    pub fn open(
+        node: &Node<S>,
+        bus: &BusName,
+        device: Name,
+        period_nanos: u64,
+        shutdown: &Shutdown,
+    ) -> Result<Self, OpenRawError> {
+        let name = bus.raw_service().map_err(|e| OpenRawError::Port {
+            service: "raw".into(),
+            detail: e.to_string(),
+        })?;
+        let service_str = name.to_string();
+        let mut last_said: Option<Instant> = None;
+        let service = loop {
+            match node
+                .service_builder(&name)
+                .publish_subscribe::<RawSample>()
+                .user_header::<RawHeader>()
+                .open()
+            {
+                Ok(s) => break s,
+                Err(PublishSubscribeOpenError::DoesNotExist)
+                | Err(PublishSubscribeOpenError::IsMarkedForDestruction) => {
+                    if last_said.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
+                        tracing::info!(service = %service_str, "waiting for the fusion service to create the raw service");
+                        last_said = Some(Instant::now());
+                    }
+                    if !shutdown.sleep(Duration::from_millis(50)) {
+                        return Err(OpenRawError::Stopped);
+                    }
+                }
+                Err(source) => {
+                    return Err(OpenRawError::Open {
+                        service: service_str,
+                        hint: explain::pubsub_open(source),
+                        source,
+                    });
+                }
+            }
+        };
+        let event = node
+            .service_builder(&name)
+            .event()
+            .open()
+            .map_err(|source| OpenRawError::Event {
+                service: service_str.clone(),
+                hint: explain::event_open(source),
+                source,
+            })?;
+        let publisher = {
+            let mut attempt = 0;
+            loop {
+                match service.publisher_builder().create() {
+                    Ok(p) => break p,
+                    Err(PublisherCreateError::ExceedsMaxSupportedPublishers) if attempt < 20 => {
+                        // A crashed driver may still hold a slot: clean dead
+                        // nodes and retry (the iceoryx2 FAQ recipe).
+                        attempt += 1;
+                        node.try_cleanup_dead_nodes();
+                        if !shutdown.sleep(Duration::from_millis(50)) {
+                            return Err(OpenRawError::Stopped);
+                        }
+                    }
+                    Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
+                        return Err(OpenRawError::Full {
+                            service: service_str,
+                        });
+                    }
+                    Err(e) => {
+                        return Err(OpenRawError::Port {
+                            service: service_str,
+                            detail: format!("{e:?}"),
+                        });
+                    }
+                }
+            }
+        };
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| OpenRawError::Port {
+                service: service_str.clone(),
+                detail: format!("{e:?}"),
+            })?;
+        let mut template = RawHeader::new(device);
+        template.session = now_nanos();
+        template.driver_pid = std::process::id();
+        template.period_nanos = period_nanos;
+        template.clock = ClockDomain::LOCAL.0;
+        Ok(Self {
+            publisher,
+            notifier,
+            template,
+            counters: PublishCounters::default(),
+        })
+    }
+
+    /// Publishes one sample: gives it the next sequence number, stamps
+    /// `t_publish` just before it is sent, and wakes the fusion service.
+    /// Returns the sequence number used.
+    pub fn publish(&mut self, stamps: Stamps, sample: &RawSample) -> Result<u64, PublishError> {
+        let seq = self.template.seq;
+        self.template.seq += 1;
+        let result = self.send(seq, stamps, sample);
+        match result {
+            Ok(()) => self.counters.published += 1,
+            Err(_) => self.counters.failed += 1,
+        }
+        result.map(|()| seq)
+    }
+
+    fn send(&mut self, seq: u64, stamps: Stamps, sample: &RawSample) -> Result<(), PublishError> {
+        let mut chunk = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| PublishError::Loan(format!("{e:?}")))?;
+        let header = chunk.user_header_mut();
+        *header = self.template;
+        header.seq = seq;
+        header.t_sample_nanos = stamps.t_sample_nanos;
+        header.t_read_nanos = stamps.t_read_nanos;
+        header.transit_nanos = stamps.transit_nanos;
+        header.t_device_nanos = stamps.t_device_nanos;
+        let mut chunk = chunk.write_payload(*sample);
+        chunk.user_header_mut().t_publish_nanos = now_nanos();
+        chunk
+            .send()
+            .map_err(|e| PublishError::Send(format!("{e:?}")))?;
+        // A failed wake-up only delays the sample until the fusion service's
+        // next wake-up; it is not lost.
+        let _ = self.notifier.notify();
+        Ok(())
+    }
+
+    /// Uses up `n` sequence numbers without publishing: for samples the device
+    /// lost before they reached the driver, so the fusion service counts them.
+    pub fn skip(&mut self, n: u64) {
+        self.template.seq += n;
+        self.counters.skipped += n;
+    }
+
+    /// The next sequence number.
+    pub fn next_seq(&self) -> u64 {
+        self.template.seq
+    }
+
+    /// This driver's session id.
+    pub fn session(&self) -> u64 {
+        self.template.session
+    }
+
+    /// Changes the nominal period announced with each sample.
+    pub fn set_period_nanos(&mut self, period_nanos: u64) {
+        self.template.period_nanos = period_nanos;
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> PublishCounters {
+        self.counters
+    }
+}
