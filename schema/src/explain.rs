@@ -1,8 +1,10 @@
 //! Plain-words explanations of iceoryx2 failures, so every process gives the
 //! user the same clear message instead of an enum name.
 
-use iceoryx2::service::builder::event::EventOpenError;
-use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 
 /// What a failure to open a pub-sub service means and what to do about it.
 pub fn pubsub_open(e: PublishSubscribeOpenError) -> &'static str {
@@ -31,7 +33,9 @@ pub fn pubsub_open(e: PublishSubscribeOpenError) -> &'static str {
         }
         E::IsMarkedForDestruction => "the service is being removed; retry in a moment",
         E::Interrupt => "interrupted by a signal",
-        _ => "the service exists with settings this process cannot use: stop every process of the bus and start again",
+        _ => {
+            "the service exists with settings this process cannot use: stop every process of the bus and start again"
+        }
     }
 }
 
@@ -52,6 +56,50 @@ pub fn event_open(e: EventOpenError) -> &'static str {
             "the event service is full: raise [fusion] max_readers or spare_devices in lab.toml and restart the fusion service"
         }
         E::Interrupt => "interrupted by a signal",
-        _ => "the event service exists with settings this process cannot use: stop every process of the bus and start again",
+        _ => {
+            "the event service exists with settings this process cannot use: stop every process of the bus and start again"
+        }
+    }
+}
+
+/// What a failure to create a pub-sub service means.
+pub fn pubsub_create(e: PublishSubscribeCreateError) -> &'static str {
+    use PublishSubscribeCreateError as E;
+    match e {
+        E::AlreadyExists | E::IsBeingCreatedByAnotherInstance => {
+            "another process created it at the same moment; is a second fusion service running on this bus?"
+        }
+        E::InsufficientPermissions => {
+            "permission denied: all processes of a bus must run as the same user (iceoryx2 files are owner-only)"
+        }
+        E::ServiceInCorruptedState | E::HangsInCreation => {
+            "leftovers of a process killed while creating it are in the way: stop every process of the bus and start again"
+        }
+        E::Interrupt => "interrupted by a signal",
+        _ => "iceoryx2 could not create the shared memory (is /dev/shm full?)",
+    }
+}
+
+/// What a failure to open or create a pub-sub service means.
+pub fn pubsub_open_or_create(e: PublishSubscribeOpenOrCreateError) -> &'static str {
+    match e {
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(e) => pubsub_open(e),
+        PublishSubscribeOpenOrCreateError::PublishSubscribeCreateError(e) => pubsub_create(e),
+        PublishSubscribeOpenOrCreateError::SystemInFlux => {
+            "another process keeps creating and removing the service; retry"
+        }
+    }
+}
+
+/// What a failure to open or create an event service means.
+pub fn event_open_or_create(e: EventOpenOrCreateError) -> &'static str {
+    match e {
+        EventOpenOrCreateError::EventOpenError(e) => event_open(e),
+        EventOpenOrCreateError::EventCreateError(_) => {
+            "iceoryx2 could not create the event service (permissions, or leftovers of a killed process: stop every process of the bus and start again)"
+        }
+        EventOpenOrCreateError::SystemInFlux => {
+            "another process keeps creating and removing the service; retry"
+        }
     }
 }

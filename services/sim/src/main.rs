@@ -1,0 +1,230 @@
+//! `trackbus-sim`: a simulated 6-DOF tracker, one process per device.
+//!
+//! Publishes the sensors' poses, in the simulated tracker's own frame and
+//! with its noise, on `<bus>/v1/raw` under `--device-id`, and the exact pose
+//! of every tracked body on `<bus>/v1/truth/<device-id>`, so accuracy can be
+//! measured end to end.
+
+mod model;
+mod script;
+
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::ipc;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use trackbus_schema::{Measurement, Pose6, RawHeader, RawSample, now_nanos};
+use trackbus_support::lab::{DriverKind, SimOptions};
+use trackbus_support::{
+    DriverArgs, RawPublisher, Shutdown, Stamps, Summary, driver_node_name, join, logging,
+};
+
+use crate::model::TrackerModel;
+
+/// A simulated 6-DOF tracker: a real model of a tracking device (several
+/// sensors on trajectories, Gaussian noise, quantisation, dropouts, latency,
+/// its own frame offset from the display), publishing on a trackbus.
+///
+/// Its options come from `[devices.<id>.sim]` in the lab file given with
+/// --config; without one it runs one sensor on a figure-eight. Ground truth
+/// is published on <bus>/v1/truth/<device-id>.
+#[derive(Debug, Parser)]
+#[command(name = "trackbus-sim", version)]
+struct Args {
+    #[command(flatten)]
+    driver: DriverArgs,
+    /// Random seed, overriding the lab's `seed` (0 = from the clock)
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+const MIN_RATE_HZ: f64 = 1.0;
+const MAX_RATE_HZ: f64 = 2000.0;
+const DEFAULT_RATE_HZ: f64 = 100.0;
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let span = logging::init("sim", Some(&args.driver.device_id), args.driver.log_format);
+    let _enter = span.enter();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("trackbus-sim: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: &Args) -> anyhow::Result<()> {
+    let setup = args.driver.setup(DriverKind::Sim)?;
+    let rate_hz = setup.rate_in(MIN_RATE_HZ, MAX_RATE_HZ, DEFAULT_RATE_HZ)?;
+    let options: SimOptions = setup
+        .device
+        .as_ref()
+        .map(|d| d.config.sim_options())
+        .unwrap_or_default();
+    if let Some(problem) = options.problems().into_iter().next() {
+        anyhow::bail!("invalid sim options: {problem}");
+    }
+    let seed = match args.seed.unwrap_or(options.seed) {
+        0 => now_nanos(),
+        s => s,
+    };
+    let base_dir = setup
+        .lab
+        .as_ref()
+        .map(|l| l.base_dir())
+        .unwrap_or_else(|| ".".into());
+    let mut model =
+        TrackerModel::new(&options, &base_dir, seed).context("cannot build the tracker model")?;
+    let mut faults = StdRng::seed_from_u64(seed ^ 0x5eed);
+
+    let shutdown = Shutdown::install().context("cannot install the signal handler")?;
+    let node = join::<ipc::Service>(&setup.bus, &driver_node_name(&setup.device_id))?;
+    let period_nanos = (1e9 / rate_hz).round() as u64;
+    let mut publisher =
+        RawPublisher::open(&node, &setup.bus, setup.device_id, period_nanos, &shutdown)
+            .with_context(|| format!("cannot publish on bus {}", setup.bus))?;
+    let truth = open_truth(&node, &setup)?;
+    let device = setup.device_id;
+    tracing::info!(
+        bus = %setup.bus,
+        rate_hz,
+        sensors = model.sensor_count(),
+        seed,
+        session = publisher.session(),
+        "streaming"
+    );
+
+    let latency_nanos = (options.latency_ms * 1e6) as u64;
+    let start = now_nanos();
+    let mut next = start;
+    let mut summary = Summary::new(Duration::from_secs(1));
+    let mut late_cycles = 0u64;
+    let mut faults_injected = 0u64;
+    let mut sample_index = 0u64;
+    while !shutdown.requested() {
+        let now = now_nanos();
+        if now < next {
+            std::thread::sleep(Duration::from_nanos((next - now).min(50_000_000)));
+            continue;
+        }
+        let t_read = now_nanos();
+        let t_sample = t_read.saturating_sub(latency_nanos).max(start);
+        let t_s = (t_sample - start) as f64 * 1e-9;
+        for sensor in 0..model.sensor_count() {
+            let m = model.measure(sensor, t_s);
+            sample_index += 1;
+            if options.dropout > 0.0 && faults.random::<f64>() < options.dropout {
+                publisher.skip(1);
+                continue;
+            }
+            let mut pose = Pose6::from_isometry(&m.measured);
+            if options.nan_every > 0 && sample_index % options.nan_every == 0 {
+                pose.pos_m[0] = f64::NAN;
+                faults_injected += 1;
+            } else if options.non_unit_every > 0 && sample_index % options.non_unit_every == 0 {
+                pose.wxyz = pose.wxyz.map(|v| v * 2.0);
+                faults_injected += 1;
+            }
+            let stamps = Stamps {
+                t_sample_nanos: t_sample,
+                t_read_nanos: t_read,
+                transit_nanos: 0,
+                t_device_nanos: t_sample - start,
+            };
+            let sample = RawSample::new(sensor as u16, Measurement::Pose(pose));
+            match publisher.publish(stamps, &sample) {
+                Ok(seq) => {
+                    summary.count();
+                    publish_truth(&truth, &publisher, device, seq, stamps, sensor, &m.truth);
+                }
+                Err(e) => tracing::debug!("{e}"),
+            }
+        }
+        next += period_nanos;
+        // After a stall (the VM descheduled us), don't burst to catch up:
+        // a real tracker would simply not have sampled in between.
+        let now = now_nanos();
+        if now > next + 5 * period_nanos {
+            late_cycles += 1;
+            next = now;
+        }
+        if let Some(rate) = summary.due() {
+            let c = publisher.counters();
+            tracing::info!(
+                rate_hz = format!("{rate:.1}"),
+                published = c.published,
+                failed = c.failed,
+                dropouts = c.skipped,
+                faults = faults_injected,
+                late_cycles,
+                "summary"
+            );
+        }
+    }
+    tracing::info!(published = publisher.counters().published, "stopping");
+    Ok(())
+}
+
+type TruthPublisher = Publisher<ipc::Service, RawSample, RawHeader>;
+
+fn open_truth(
+    node: &iceoryx2::node::Node<ipc::Service>,
+    setup: &trackbus_support::DriverSetup,
+) -> anyhow::Result<TruthPublisher> {
+    let name = setup.bus.truth_service(&setup.device_id)?;
+    let service = node
+        .service_builder(&name)
+        .publish_subscribe::<RawSample>()
+        .user_header::<RawHeader>()
+        .max_publishers(2)
+        .max_subscribers(8)
+        .subscriber_max_buffer_size(1024)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "cannot open {name}: {}",
+                trackbus_schema::explain::pubsub_open_or_create(e)
+            )
+        })?;
+    service
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("cannot publish ground truth on {name}: {e:?}"))
+}
+
+fn publish_truth(
+    truth: &TruthPublisher,
+    raw: &RawPublisher<ipc::Service>,
+    device: trackbus_schema::Name,
+    seq: u64,
+    stamps: Stamps,
+    sensor: usize,
+    pose: &nalgebra::Isometry3<f64>,
+) {
+    let Ok(mut chunk) = truth.loan_uninit() else {
+        return;
+    };
+    let h = chunk.user_header_mut();
+    *h = RawHeader::new(device);
+    h.session = raw.session();
+    h.seq = seq;
+    h.t_sample_nanos = stamps.t_sample_nanos;
+    h.t_read_nanos = stamps.t_read_nanos;
+    h.t_publish_nanos = now_nanos();
+    h.driver_pid = std::process::id();
+    let chunk = chunk.write_payload(RawSample::new(
+        sensor as u16,
+        Measurement::Pose(Pose6::from_isometry(pose)),
+    ));
+    // Ground truth is best effort: nobody may be listening.
+    let _ = chunk.send();
+}
