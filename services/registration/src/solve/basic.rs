@@ -163,7 +163,10 @@ pub(crate) mod tests {
         );
         let mut c = Isometry3::identity();
         c.translation.x = f64::INFINITY;
-        assert_eq!(basic_registration(&k, &c), Err(BasicError::CaptureNotFinite));
+        assert_eq!(
+            basic_registration(&k, &c),
+            Err(BasicError::CaptureNotFinite)
+        );
         let mut bad_k = k;
         bad_k.translation.z = f64::NAN;
         assert_eq!(

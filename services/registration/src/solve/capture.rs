@@ -137,13 +137,13 @@ pub fn average_rotation(rotations: &[UnitQuaternion<f64>]) -> Option<UnitQuatern
         acc += v * v.transpose();
     }
     let eig = acc.symmetric_eigen();
-    let (best, _) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .fold((0, f64::NEG_INFINITY), |(bi, bv), (i, &v)| {
-            if v > bv { (i, v) } else { (bi, bv) }
-        });
+    let (best, _) =
+        eig.eigenvalues
+            .iter()
+            .enumerate()
+            .fold((0, f64::NEG_INFINITY), |(bi, bv), (i, &v)| {
+                if v > bv { (i, v) } else { (bi, bv) }
+            });
     let mut v = eig.eigenvectors.column(best).into_owned();
     if v[3] < 0.0 {
         v = -v;

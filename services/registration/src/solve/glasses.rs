@@ -286,10 +286,7 @@ mod tests {
         );
         assert_eq!(eyes(&nan, 0.063), Err(EyesError::HeadNotFinite));
         for bad in [0.0, -0.06, 63.0, f64::NAN] {
-            assert!(matches!(
-                eyes(&k, bad),
-                Err(EyesError::Interocular { .. })
-            ));
+            assert!(matches!(eyes(&k, bad), Err(EyesError::Interocular { .. })));
         }
     }
 }

@@ -32,7 +32,9 @@ pub use glasses::{
     Eyes, EyesError, GlassesError, SystemAndGlasses, decompose, eyes, head_pose, mount_offset,
     mount_offset_eq9, register_system_and_glasses,
 };
-pub use hand_eye::{HandEye, HandEyeError, HandEyeOptions, HandEyePair, MotionCheck, solve_hand_eye};
+pub use hand_eye::{
+    HandEye, HandEyeError, HandEyeOptions, HandEyePair, MotionCheck, solve_hand_eye,
+};
 pub use known_point::{KnownPoint, KnownPointError, Length, LengthError, parse_length_m};
 pub use multipoint::{
     FitError, FitWarning, PointFit, PointFitOptions, PointPair, PoseFit, PoseFitOptions, PosePair,
