@@ -129,16 +129,18 @@ impl DriverArgs {
         };
         let device = match &lab {
             Some(l) => {
-                let d = l.device(device_id.as_str()).ok_or_else(|| SetupError::NotInLab {
-                    id: self.device_id.clone(),
-                    path: l.path.clone().unwrap_or_default(),
-                    known: l
-                        .devices
-                        .iter()
-                        .map(|d| d.id.as_str().to_owned())
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                })?;
+                let d = l
+                    .device(device_id.as_str())
+                    .ok_or_else(|| SetupError::NotInLab {
+                        id: self.device_id.clone(),
+                        path: l.path.clone().unwrap_or_default(),
+                        known: l
+                            .devices
+                            .iter()
+                            .map(|d| d.id.as_str().to_owned())
+                            .collect::<Vec<_>>()
+                            .join(", "),
+                    })?;
                 if d.config.kind() != this && d.config.kind() != crate::lab::DriverKind::Exec {
                     return Err(SetupError::WrongDriver {
                         id: self.device_id.clone(),

@@ -17,7 +17,9 @@ use crate::shutdown::Shutdown;
 #[derive(Debug, thiserror::Error)]
 pub enum JoinError {
     /// iceoryx2 could not create a node (permissions, full disk).
-    #[error("cannot join bus {bus}: iceoryx2 node creation failed ({detail}); all processes of a bus must run as the same user")]
+    #[error(
+        "cannot join bus {bus}: iceoryx2 node creation failed ({detail}); all processes of a bus must run as the same user"
+    )]
     Node {
         /// The bus.
         bus: String,
@@ -74,7 +76,9 @@ pub enum OpenRawError {
         source: EventOpenError,
     },
     /// No more publishers fit on the raw service.
-    #[error("{service} has no room for another driver even after cleaning dead ones; raise [fusion] spare_devices in lab.toml and restart the fusion service")]
+    #[error(
+        "{service} has no room for another driver even after cleaning dead ones; raise [fusion] spare_devices in lab.toml and restart the fusion service"
+    )]
     Full {
         /// The service.
         service: String,

@@ -310,7 +310,10 @@ impl DeviceConfig {
 
     /// Options of the sim driver (defaults when the table is absent).
     pub fn sim_options(&self) -> SimOptions {
-        self.sim.as_ref().map(|s| s.get_ref().clone()).unwrap_or_default()
+        self.sim
+            .as_ref()
+            .map(|s| s.get_ref().clone())
+            .unwrap_or_default()
     }
 
     /// The tracking system name.
@@ -502,7 +505,9 @@ pub enum LabProblem {
         known: String,
     },
     /// A device carries options for another driver.
-    #[error("device {device:?} has driver = {driver:?} but a [devices.{device}.{table}] table; rename the table or change the driver")]
+    #[error(
+        "device {device:?} has driver = {driver:?} but a [devices.{device}.{table}] table; rename the table or change the driver"
+    )]
     OptionsForOtherDriver {
         /// The device.
         device: String,

@@ -205,7 +205,10 @@ impl SimOptions {
             out.push("sensors is empty; give at least one sensor".to_owned());
         }
         if self.sensors.len() > 32 {
-            out.push(format!("{} sensors; at most 32 are supported", self.sensors.len()));
+            out.push(format!(
+                "{} sensors; at most 32 are supported",
+                self.sensors.len()
+            ));
         }
         for (name, v) in [
             ("position_noise_m", self.position_noise_m),
@@ -218,20 +221,31 @@ impl SimOptions {
             }
         }
         if !(0.0..=1.0).contains(&self.dropout) {
-            out.push(format!("dropout = {} must be between 0 and 1", self.dropout));
+            out.push(format!(
+                "dropout = {} must be between 0 and 1",
+                self.dropout
+            ));
         }
         if !self.tracker_from_display.is_finite() {
             out.push("tracker_from_display holds a non-finite number".to_owned());
         }
         for (i, s) in self.sensors.iter().enumerate() {
             if !(s.period_s.is_finite() && s.period_s > 0.0) {
-                out.push(format!("sensors[{i}].period_s = {} must be > 0", s.period_s));
+                out.push(format!(
+                    "sensors[{i}].period_s = {} must be > 0",
+                    s.period_s
+                ));
             }
             if !(s.radius_m.is_finite() && s.radius_m >= 0.0) {
-                out.push(format!("sensors[{i}].radius_m = {} must be >= 0", s.radius_m));
+                out.push(format!(
+                    "sensors[{i}].radius_m = {} must be >= 0",
+                    s.radius_m
+                ));
             }
             if s.trajectory == Trajectory::Csv && s.csv.is_none() {
-                out.push(format!("sensors[{i}] has trajectory = \"csv\" but no csv file"));
+                out.push(format!(
+                    "sensors[{i}] has trajectory = \"csv\" but no csv file"
+                ));
             }
             if !s.mount.is_finite() {
                 out.push(format!("sensors[{i}].mount holds a non-finite number"));

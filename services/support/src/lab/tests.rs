@@ -16,13 +16,19 @@ fn demo_lab_is_valid() {
     let lab = Lab::demo().unwrap();
     assert_eq!(lab.devices.len(), 3);
     assert_eq!(lab.targets.len(), 3);
-    let head = lab.targets.iter().find(|t| t.name.as_str() == "head").unwrap();
+    let head = lab
+        .targets
+        .iter()
+        .find(|t| t.name.as_str() == "head")
+        .unwrap();
     assert!(head.config.glasses);
     assert_eq!(head.device.as_str(), "head-tracker");
-    assert_eq!(lab.device("head-tracker").unwrap().period_nanos(), Some(4_166_667));
+    assert_eq!(
+        lab.device("head-tracker").unwrap().period_nanos(),
+        Some(4_166_667)
+    );
     assert!(DEMO_REGISTRATION.contains("[systems.head-tracker]"));
 }
-
 
 #[test]
 fn unknown_key_names_key_and_line() {
@@ -50,7 +56,14 @@ fn target_with_unknown_device_names_line_and_known_devices() {
     let e = Lab::parse(text, Some(Path::new("lab.toml"))).unwrap_err();
     let msg = err_text(&e);
     assert!(
-        matches!(&e, LabError::Invalid { line: Some(5), problem: LabProblem::UnknownDevice { .. }, .. }),
+        matches!(
+            &e,
+            LabError::Invalid {
+                line: Some(5),
+                problem: LabProblem::UnknownDevice { .. },
+                ..
+            }
+        ),
         "{msg}"
     );
     assert!(msg.contains("known: a"), "{msg}");
@@ -62,7 +75,13 @@ fn options_for_another_driver_are_refused() {
     let text = "[devices.a]\ndriver = \"fastrak\"\n[devices.a.sim]\nseed = 1\n";
     let e = Lab::parse(text, None).unwrap_err();
     assert!(
-        matches!(&e, LabError::Invalid { problem: LabProblem::OptionsForOtherDriver { table: "sim", .. }, .. }),
+        matches!(
+            &e,
+            LabError::Invalid {
+                problem: LabProblem::OptionsForOtherDriver { table: "sim", .. },
+                ..
+            }
+        ),
         "{}",
         err_text(&e)
     );
@@ -75,11 +94,17 @@ fn bad_values_are_refused() {
         ("[devices.a]\ndriver = \"sim\"\nrate_hz = 1e9\n", "rate_hz"),
         ("[devices.a]\ndriver = \"warp\"\n", "warp"),
         ("[devices.\"a b\"]\ndriver = \"sim\"\n", "not a valid name"),
-        ("[devices.a]\ndriver = \"sim\"\n[devices.a.sim]\ndropout = 2\n", "dropout"),
+        (
+            "[devices.a]\ndriver = \"sim\"\n[devices.a.sim]\ndropout = 2\n",
+            "dropout",
+        ),
         ("[devices.a]\ndriver = \"exec\"\n", "command"),
         ("[lab]\nbus = \"a/b\"\n", "bus"),
         ("[fusion]\nwait = \"sometimes\"\n", "sometimes"),
-        ("[devices.a]\ndriver = \"sim\"\n[targets.t]\ndevice = \"a\"\nvelocity_smoothing = 0\n", "velocity_smoothing"),
+        (
+            "[devices.a]\ndriver = \"sim\"\n[targets.t]\ndevice = \"a\"\nvelocity_smoothing = 0\n",
+            "velocity_smoothing",
+        ),
     ] {
         let e = Lab::parse(text, None).unwrap_err();
         let msg = err_text(&e);
@@ -91,7 +116,13 @@ fn bad_values_are_refused() {
 fn paths_resolve_against_the_lab_file() {
     let text = "[lab]\nregistration = \"reg/r.toml\"\n";
     let lab = Lab::parse(text, Some(Path::new("/labs/one/lab.toml"))).unwrap();
-    assert_eq!(lab.registration_path(), PathBuf::from("/labs/one/reg/r.toml"));
+    assert_eq!(
+        lab.registration_path(),
+        PathBuf::from("/labs/one/reg/r.toml")
+    );
     let lab = Lab::parse("", Some(Path::new("lab.toml"))).unwrap();
-    assert_eq!(lab.registration_path(), PathBuf::from("./registration.toml"));
+    assert_eq!(
+        lab.registration_path(),
+        PathBuf::from("./registration.toml")
+    );
 }

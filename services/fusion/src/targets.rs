@@ -1,0 +1,467 @@
+//! Per-target processing: registration applied, velocity estimated,
+//! staleness tracked, poses produced.
+
+use nalgebra::{Isometry3, Point3, Similarity3, Translation3, UnitQuaternion, Vector3};
+use trackbus_schema::{
+    ClockDomain, Contributors, Pose, PoseHeader, PoseState, RawHeader, SourceRef,
+};
+
+/// The transforms that turn a sensor reading into a target pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Frames {
+    /// `M`: the tracking system's registration.
+    pub display_from_tracker: Similarity3<f64>,
+    /// `O`: the target's offset from its sensor.
+    pub sensor_from_target: Isometry3<f64>,
+    /// Interocular distance for glasses, metres (0 otherwise).
+    pub interocular_m: f64,
+}
+
+impl Frames {
+    /// Identity registration and offset.
+    pub fn identity() -> Self {
+        Self {
+            display_from_tracker: Similarity3::identity(),
+            sensor_from_target: Isometry3::identity(),
+            interocular_m: 0.0,
+        }
+    }
+
+    /// `M · X · O` as a pose: the target in display coordinates.
+    pub fn apply(&self, tracker_from_sensor: &Isometry3<f64>) -> Isometry3<f64> {
+        let m = &self.display_from_tracker;
+        let o = &self.sensor_from_target;
+        let p_tracker = tracker_from_sensor * Point3::from(o.translation.vector);
+        let p_display = m * p_tracker;
+        let r = m.isometry.rotation * tracker_from_sensor.rotation * o.rotation;
+        Isometry3::from_parts(Translation3::from(p_display.coords), r)
+    }
+}
+
+/// A validated reading of one sensor, in the tracker's frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// Position, if measured.
+    pub position: Option<Vector3<f64>>,
+    /// Orientation, if measured.
+    pub rotation: Option<UnitQuaternion<f64>>,
+    /// Contributor bits.
+    pub contributors: u32,
+}
+
+/// Settings of one target from the lab.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TargetSpec {
+    /// Name.
+    pub name: trackbus_schema::Name,
+    /// Index of the feeding device in the device table.
+    pub device: usize,
+    /// Sensor of that device.
+    pub sensor: u16,
+    /// Glasses: poses carry the interocular distance.
+    pub glasses: bool,
+    /// Offset used when the registration has none.
+    pub lab_offset: Option<Isometry3<f64>>,
+    /// Stale after this many periods without a sample.
+    pub stale_after_periods: f64,
+    /// Lost after this long stale, ns.
+    pub lost_after_nanos: u64,
+    /// Weight of the newest velocity estimate.
+    pub velocity_smoothing: f64,
+}
+
+/// One target's running state.
+#[derive(Debug, Clone)]
+pub struct TargetState {
+    /// Settings.
+    pub spec: TargetSpec,
+    tracker_from_sensor: Isometry3<f64>,
+    has_reading: bool,
+    pose: Pose,
+    header: PoseHeader,
+    /// Fusion-clock arrival of the newest sample used.
+    t_in_last: u64,
+    seq: u64,
+    /// Poses produced.
+    pub poses: u64,
+    window_start: u64,
+    window_count: u64,
+    /// Pose rate over the last window, Hz.
+    pub rate_hz: f32,
+}
+
+impl TargetState {
+    /// A target with no pose yet.
+    pub fn new(spec: TargetSpec) -> Self {
+        let pose = Pose::empty(spec.name);
+        Self {
+            spec,
+            tracker_from_sensor: Isometry3::identity(),
+            has_reading: false,
+            pose,
+            header: PoseHeader::default(),
+            t_in_last: 0,
+            seq: 0,
+            poses: 0,
+            window_start: 0,
+            window_count: 0,
+            rate_hz: 0.0,
+        }
+    }
+
+    /// The newest pose and its header.
+    pub fn last(&self) -> (&PoseHeader, &Pose) {
+        (&self.header, &self.pose)
+    }
+
+    /// State of the newest pose.
+    pub fn state(&self) -> PoseState {
+        self.pose.state()
+    }
+
+    /// A new reading from the target's sensor: returns the pose to publish.
+    #[allow(clippy::too_many_arguments)]
+    pub fn update(
+        &mut self,
+        reading: &Reading,
+        raw: &RawHeader,
+        sensor: u16,
+        t_in: u64,
+        frames: &Frames,
+        period_nanos: u64,
+        fusion_session: u64,
+    ) -> (PoseHeader, Pose) {
+        // A reading may carry only position or only orientation: keep the
+        // other part from the previous reading.
+        let prev = self.tracker_from_sensor;
+        let t = reading.position.unwrap_or(prev.translation.vector);
+        let r = reading.rotation.unwrap_or(prev.rotation);
+        self.tracker_from_sensor = Isometry3::from_parts(Translation3::from(t), r);
+        let display_from_target = frames.apply(&self.tracker_from_sensor);
+
+        let t_sample = if raw.t_sample_nanos > 0 {
+            raw.t_sample_nanos
+        } else {
+            raw.t_read_nanos
+        };
+        let (mut lin, mut ang) = ([0.0; 3], [0.0; 3]);
+        if self.has_reading
+            && self.header.t_sample_nanos > 0
+            && t_sample > self.header.t_sample_nanos
+        {
+            let dt = (t_sample - self.header.t_sample_nanos) as f64 * 1e-9;
+            if dt < 0.5 {
+                let a = self.spec.velocity_smoothing;
+                let prev_pose = self.pose.isometry();
+                let v =
+                    (display_from_target.translation.vector - prev_pose.translation.vector) / dt;
+                let w = (display_from_target.rotation * prev_pose.rotation.inverse()).scaled_axis()
+                    / dt;
+                let old_v = Vector3::from(self.pose.lin_vel_m_s);
+                let old_w = Vector3::from(self.pose.ang_vel_rad_s);
+                let fresh = self.pose.state() == PoseState::Ok;
+                let v = if fresh { a * v + (1.0 - a) * old_v } else { v };
+                let w = if fresh { a * w + (1.0 - a) * old_w } else { w };
+                lin = v.into();
+                ang = w.into();
+            }
+        }
+        self.has_reading = true;
+
+        let stale_after = self.stale_after_nanos(period_nanos);
+        let mut pose = Pose::empty(self.spec.name);
+        pose.set_isometry(&display_from_target);
+        pose.lin_vel_m_s = lin;
+        pose.ang_vel_rad_s = ang;
+        pose.stale_after_nanos = t_in.saturating_sub(t_sample) + stale_after;
+        pose.quality = 1.0;
+        pose.state = PoseState::Ok as u32;
+        pose.contributors = reading.contributors;
+        pose.interocular_m = if self.spec.glasses {
+            frames.interocular_m as f32
+        } else {
+            0.0
+        };
+
+        let mut header = PoseHeader {
+            seq: self.seq,
+            fusion_session,
+            t_sample_nanos: t_sample,
+            t_read_nanos: raw.t_read_nanos,
+            t_publish_nanos: raw.t_publish_nanos,
+            t_fusion_in_nanos: t_in,
+            t_fusion_out_nanos: 0,
+            transit_nanos: raw.transit_nanos,
+            clock: ClockDomain::LOCAL.0,
+            ..PoseHeader::default()
+        };
+        header.sources[0] = SourceRef {
+            device: raw.device,
+            session: raw.session,
+            seq: raw.seq,
+            sensor,
+            reserved: [0; 3],
+        };
+        header.source_count = 1;
+        self.seq += 1;
+        self.t_in_last = t_in;
+        self.count(t_in);
+        self.pose = pose;
+        self.header = header;
+        (header, pose)
+    }
+
+    fn stale_after_nanos(&self, period_nanos: u64) -> u64 {
+        (self.spec.stale_after_periods * period_nanos as f64) as u64
+    }
+
+    fn count(&mut self, now: u64) {
+        self.poses += 1;
+        self.window_count += 1;
+        if self.window_start == 0 {
+            self.window_start = now;
+        }
+    }
+
+    /// Rolls the rate window (about once a second).
+    pub fn roll_rate(&mut self, now: u64) {
+        if self.window_start == 0 {
+            return;
+        }
+        let span = now.saturating_sub(self.window_start);
+        if span >= 500_000_000 {
+            self.rate_hz = (self.window_count as f64 / (span as f64 * 1e-9)) as f32;
+            self.window_count = 0;
+            self.window_start = now;
+        }
+    }
+
+    /// When this target next needs looking at (fusion clock), if ever.
+    pub fn deadline(&self, period_nanos: u64) -> Option<u64> {
+        match self.pose.state() {
+            PoseState::Ok | PoseState::Predicted => {
+                Some(self.t_in_last + self.stale_after_nanos(period_nanos) + 1)
+            }
+            PoseState::Stale => Some(self.t_in_last + self.spec.lost_after_nanos + 1),
+            PoseState::None | PoseState::Lost => None,
+        }
+    }
+
+    /// At fusion-clock `now`: if the target just became stale or lost,
+    /// the pose announcing it (the last good pose, velocities zeroed).
+    pub fn check(&mut self, now: u64, period_nanos: u64) -> Option<(PoseHeader, Pose)> {
+        let silent = now.saturating_sub(self.t_in_last);
+        let next = match self.pose.state() {
+            PoseState::Ok | PoseState::Predicted
+                if silent > self.stale_after_nanos(period_nanos) =>
+            {
+                PoseState::Stale
+            }
+            PoseState::Stale if silent > self.spec.lost_after_nanos => PoseState::Lost,
+            _ => return None,
+        };
+        self.pose.state = next as u32;
+        self.pose.quality = if next == PoseState::Stale { 0.5 } else { 0.0 };
+        self.pose.lin_vel_m_s = [0.0; 3];
+        self.pose.ang_vel_rad_s = [0.0; 3];
+        self.header.seq = self.seq;
+        self.header.t_fusion_in_nanos = now;
+        self.seq += 1;
+        Some((self.header, self.pose))
+    }
+
+    /// Status record.
+    pub fn status(&self) -> trackbus_schema::TargetStatus {
+        trackbus_schema::TargetStatus {
+            target: self.spec.name,
+            state: self.pose.state,
+            contributors: self.pose.contributors,
+            t_sample_nanos: self.header.t_sample_nanos,
+            poses: self.poses,
+            rate_hz: self.rate_hz,
+            reserved: 0,
+        }
+    }
+}
+
+/// Contributor bits for a reading with position and/or orientation from a
+/// full-pose tracker.
+pub fn six_dof() -> u32 {
+    Contributors::TRACKER_6DOF
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use trackbus_schema::Name;
+
+    fn spec() -> TargetSpec {
+        TargetSpec {
+            name: Name::new("t").unwrap(),
+            device: 0,
+            sensor: 0,
+            glasses: true,
+            lab_offset: None,
+            stale_after_periods: 2.0,
+            lost_after_nanos: 1_000_000_000,
+            velocity_smoothing: 1.0,
+        }
+    }
+
+    fn iso(t: [f64; 3], r: [f64; 3]) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::from(Vector3::from(t)),
+            UnitQuaternion::from_euler_angles(r[0], r[1], r[2]),
+        )
+    }
+
+    fn reading(x: &Isometry3<f64>) -> Reading {
+        Reading {
+            position: Some(x.translation.vector),
+            rotation: Some(x.rotation),
+            contributors: six_dof(),
+        }
+    }
+
+    fn raw(t_sample: u64) -> RawHeader {
+        let mut h = RawHeader::new(Name::new("d").unwrap());
+        h.t_sample_nanos = t_sample;
+        h.t_read_nanos = t_sample + 10;
+        h.t_publish_nanos = t_sample + 20;
+        h
+    }
+
+    proptest! {
+        // The 4x4 product M·X·O of the paper (seed 000, eq. 1 and 9).
+        #[test]
+        fn apply_is_the_matrix_product(
+            mt in prop::array::uniform3(-2.0f64..2.0), mr in prop::array::uniform3(-3.0f64..3.0),
+            xt in prop::array::uniform3(-2.0f64..2.0), xr in prop::array::uniform3(-3.0f64..3.0),
+            ot in prop::array::uniform3(-0.2f64..0.2), or in prop::array::uniform3(-3.0f64..3.0),
+            s in 0.5f64..2.0,
+        ) {
+            let m = Similarity3::from_isometry(iso(mt, mr), s);
+            let x = iso(xt, xr);
+            let o = iso(ot, or);
+            let f = Frames { display_from_tracker: m, sensor_from_target: o, interocular_m: 0.063 };
+            let got = f.apply(&x).to_homogeneous();
+            let want = m.to_homogeneous() * x.to_homogeneous() * o.to_homogeneous();
+            // Position: the last column; rotation: the 3x3 block without scale.
+            for r in 0..3 {
+                prop_assert!((got[(r, 3)] - want[(r, 3)]).abs() < 1e-9);
+                for c in 0..3 {
+                    prop_assert!((got[(r, c)] - want[(r, c)] / s).abs() < 1e-9);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn velocity_is_the_finite_difference() {
+        let mut t = TargetState::new(spec());
+        let f = Frames::identity();
+        t.update(
+            &reading(&iso([0.0; 3], [0.0; 3])),
+            &raw(1_000_000_000),
+            0,
+            1,
+            &f,
+            10_000_000,
+            1,
+        );
+        let (_, p) = t.update(
+            &reading(&iso([0.01, 0.0, -0.02], [0.0, 0.0, 0.01])),
+            &raw(1_010_000_000),
+            0,
+            2,
+            &f,
+            10_000_000,
+            1,
+        );
+        assert!((p.lin_vel_m_s[0] - 1.0).abs() < 1e-9);
+        assert!((p.lin_vel_m_s[2] + 2.0).abs() < 1e-9);
+        assert!((p.ang_vel_rad_s[2] - 1.0).abs() < 1e-9);
+        assert_eq!(p.state(), PoseState::Ok);
+        assert!(
+            (p.interocular_m - 0.0).abs() < 1e-9,
+            "identity frames carry no IPD"
+        );
+    }
+
+    #[test]
+    fn goes_stale_after_two_periods_then_lost() {
+        let mut t = TargetState::new(spec());
+        let f = Frames::identity();
+        let period = 10_000_000;
+        let t_in = 5_000_000_000;
+        t.update(
+            &reading(&iso([0.0; 3], [0.0; 3])),
+            &raw(t_in - 1000),
+            0,
+            t_in,
+            &f,
+            period,
+            1,
+        );
+        assert_eq!(t.deadline(period), Some(t_in + 2 * period + 1));
+        assert!(
+            t.check(t_in + 2 * period, period).is_none(),
+            "not before two periods"
+        );
+        let (_, p) = t
+            .check(t_in + 2 * period + 1, period)
+            .expect("stale at two periods");
+        assert_eq!(p.state(), PoseState::Stale);
+        assert!(
+            t.check(t_in + 3 * period, period).is_none(),
+            "announced once"
+        );
+        let (_, p) = t.check(t_in + 1_000_000_001, period).expect("lost");
+        assert_eq!(p.state(), PoseState::Lost);
+        assert_eq!(t.deadline(period), None);
+        // A fresh sample brings it back.
+        let (_, p) = t.update(
+            &reading(&iso([0.0; 3], [0.0; 3])),
+            &raw(t_in + 2_000_000_000),
+            0,
+            t_in + 2_000_000_100,
+            &f,
+            period,
+            1,
+        );
+        assert_eq!(p.state(), PoseState::Ok);
+    }
+
+    #[test]
+    fn partial_readings_keep_the_other_part() {
+        let mut t = TargetState::new(spec());
+        let f = Frames::identity();
+        let full = iso([1.0, 2.0, 3.0], [0.3, 0.0, 0.0]);
+        t.update(&reading(&full), &raw(1), 0, 1, &f, 1, 1);
+        let pos_only = Reading {
+            position: Some(Vector3::new(4.0, 5.0, 6.0)),
+            rotation: None,
+            contributors: Contributors::POSITION,
+        };
+        let (_, p) = t.update(&pos_only, &raw(2), 0, 2, &f, 1, 1);
+        let got = p.isometry();
+        assert!((got.translation.vector - Vector3::new(4.0, 5.0, 6.0)).norm() < 1e-12);
+        assert!(got.rotation.angle_to(&full.rotation) < 1e-12);
+    }
+
+    #[test]
+    fn stale_after_for_readers_is_measured_from_the_sample() {
+        let mut t = TargetState::new(spec());
+        let (_, p) = t.update(
+            &reading(&Isometry3::identity()),
+            &raw(1_000),
+            0,
+            5_000,
+            &Frames::identity(),
+            100,
+            1,
+        );
+        assert_eq!(p.stale_after_nanos, 4_000 + 200);
+    }
+}
