@@ -1,0 +1,450 @@
+//! The driver loop: reset, stream, publish; watchdog, reconnect with
+//! backoff, the once-per-second summary.
+
+use std::io;
+use std::time::{Duration, Instant};
+
+use iceoryx2::service::Service;
+use trackbus_schema::{Measurement, Pose6, RawSample, now_nanos};
+use trackbus_support::lab::fastrak::{FASTRAK_MAX_STATIONS, FastrakOptions};
+use trackbus_support::{RawPublisher, Shutdown, Stamps, Summary};
+
+use crate::device::{self, Port, Read1, ResetError};
+use crate::protocol::{self, Arrival, Parser, Record};
+
+/// Size of one read.
+const READ_BUF: usize = 4096;
+
+/// Counters of the driver since it started.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DriverCounters {
+    /// Samples handed to the bus.
+    pub published: u64,
+    /// Samples the bus refused (their sequence numbers are used up, so the
+    /// fusion service counts them as lost).
+    pub publish_failed: u64,
+    /// Valid records of stations not in `stations`.
+    pub ignored: u64,
+    /// Valid records whose status byte was not a space (the unit flagged
+    /// an error or warning; published anyway, with the byte).
+    pub flagged: u64,
+    /// Times the port was closed and opened again (stall, I/O error).
+    pub reconnects: u64,
+    /// Reset attempts that failed (bad status answer, I/O error).
+    pub failed_resets: u64,
+}
+
+/// Exponential backoff between reopen attempts.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    initial: Duration,
+    max: Duration,
+    next: Duration,
+}
+
+impl Backoff {
+    /// Starts at `initial`, doubles up to `max`.
+    pub fn new(initial: Duration, max: Duration) -> Self {
+        Self {
+            initial,
+            max,
+            next: initial,
+        }
+    }
+
+    /// The wait to use now; the one after is twice as long.
+    pub fn next_wait(&mut self) -> Duration {
+        let d = self.next;
+        self.next = (self.next * 2).min(self.max).max(self.initial);
+        d
+    }
+
+    /// Back to the initial wait (after the unit streamed again).
+    pub fn reset(&mut self) {
+        self.next = self.initial;
+    }
+}
+
+/// How a streaming phase ended.
+#[derive(Debug)]
+enum StreamEnd {
+    /// A stop was requested.
+    Stopped,
+    /// No valid record for the watchdog time.
+    Stalled,
+    /// The port failed.
+    Lost(io::Error),
+}
+
+/// The driver of one unit.
+pub struct Driver<'a, S: Service> {
+    opts: &'a FastrakOptions,
+    publisher: RawPublisher<S>,
+    shutdown: &'a Shutdown,
+    parser: Parser,
+    published_station: [bool; FASTRAK_MAX_STATIONS as usize + 1],
+    stamp: StampRule,
+    counters: DriverCounters,
+    /// Valid records in the current streaming phase.
+    phase_records: u64,
+}
+
+impl<S: Service> std::fmt::Debug for Driver<'_, S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Driver")
+            .field("port", &self.opts.port)
+            .field("counters", &self.counters)
+            .field("parser", &self.parser.counters())
+            .finish()
+    }
+}
+
+impl<'a, S: Service> Driver<'a, S> {
+    /// A driver for the unit of `opts`, publishing through `publisher`.
+    pub fn new(
+        opts: &'a FastrakOptions,
+        publisher: RawPublisher<S>,
+        shutdown: &'a Shutdown,
+    ) -> Self {
+        let mut published_station = [false; FASTRAK_MAX_STATIONS as usize + 1];
+        for s in &opts.stations {
+            if let Some(slot) = published_station.get_mut(usize::from(*s)) {
+                *slot = true;
+            }
+        }
+        Self {
+            opts,
+            publisher,
+            shutdown,
+            parser: Parser::new(opts.baud, opts.units),
+            published_station,
+            stamp: StampRule {
+                byte_nanos: protocol::byte_nanos(opts.baud),
+                device_latency_nanos: opts.device_latency_us.saturating_mul(1000),
+                transit_nanos: protocol::record_transit_nanos(opts.baud),
+            },
+            counters: DriverCounters::default(),
+            phase_records: 0,
+        }
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> DriverCounters {
+        self.counters
+    }
+
+    /// Runs until a stop is requested: resets the unit on `port`, streams,
+    /// and on a stall or a port failure reopens the port and resets again,
+    /// with backoff. Port and reset failures are logged and retried, never
+    /// returned.
+    pub fn run(&mut self, port: Port) {
+        let opts = self.opts;
+        let mut port = Some(port);
+        let mut attempt = 1u32;
+        let mut backoff = Backoff::new(
+            Duration::from_millis(opts.reconnect_backoff_ms),
+            Duration::from_millis(opts.max_reconnect_backoff_ms),
+        );
+        while !self.shutdown.requested() {
+            let p = match port.as_mut() {
+                Some(p) => p,
+                None => match self.reopen(&mut backoff) {
+                    Some(p) => port.insert(p),
+                    None => return,
+                },
+            };
+            match device::reset(p, opts, attempt, self.shutdown) {
+                Ok(_) => {}
+                Err(ResetError::Stopped) => return,
+                Err(e) => {
+                    self.counters.failed_resets += 1;
+                    let wait = backoff.next_wait();
+                    let reopen = matches!(e, ResetError::Io(_));
+                    tracing::warn!(
+                        "reset attempt {attempt} of {} failed: {}; {} in {:.1} s with a stronger reset{}",
+                        opts.port.display(),
+                        error_chain(&e),
+                        if reopen {
+                            "reopening the port"
+                        } else {
+                            "retrying"
+                        },
+                        wait.as_secs_f64(),
+                        if attempt >= 4 {
+                            " (power-cycle the unit if this goes on)"
+                        } else {
+                            ""
+                        }
+                    );
+                    if reopen {
+                        port = None;
+                        self.counters.reconnects += 1;
+                    }
+                    attempt += 1;
+                    if !self.shutdown.sleep(wait) {
+                        return;
+                    }
+                    continue;
+                }
+            }
+            self.parser.clear();
+            self.phase_records = 0;
+            let end = self.stream(p);
+            if self.phase_records > 0 {
+                attempt = 1;
+                backoff.reset();
+            } else {
+                attempt += 1;
+            }
+            let why = match end {
+                StreamEnd::Stopped => return,
+                StreamEnd::Stalled => format!(
+                    "no valid record for {:.1} s",
+                    Duration::from_millis(opts.watchdog_ms).as_secs_f64()
+                ),
+                StreamEnd::Lost(e) => format!("the port failed ({e})"),
+            };
+            port = None;
+            self.counters.reconnects += 1;
+            let wait = backoff.next_wait();
+            tracing::warn!(
+                "{} from {}: reopening the port and resetting the unit in {:.1} s (reconnect {})",
+                why,
+                opts.port.display(),
+                wait.as_secs_f64(),
+                self.counters.reconnects
+            );
+            if !self.shutdown.sleep(wait) {
+                return;
+            }
+        }
+    }
+
+    /// Opens the port again, retrying with backoff. `None` on a stop.
+    #[tracing::instrument(skip_all, fields(port = %self.opts.port.display()))]
+    fn reopen(&mut self, backoff: &mut Backoff) -> Option<Port> {
+        loop {
+            if self.shutdown.requested() {
+                return None;
+            }
+            match device::open(&self.opts.port, self.opts.baud) {
+                Ok(p) => {
+                    tracing::info!("reopened {}", self.opts.port.display());
+                    return Some(p);
+                }
+                Err(e) => {
+                    let wait = backoff.next_wait();
+                    tracing::warn!("{e}; retrying in {:.1} s", wait.as_secs_f64());
+                    if !self.shutdown.sleep(wait) {
+                        return None;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Reads, parses and publishes until a stop, a stall or a port failure.
+    fn stream(&mut self, port: &mut Port) -> StreamEnd {
+        let watchdog = Duration::from_millis(self.opts.watchdog_ms);
+        let mut buf = vec![0u8; READ_BUF];
+        let mut summary = Summary::new(Duration::from_secs(1));
+        let mut last_record = Instant::now();
+        // When the input was last seen empty: no byte of the next read can
+        // have arrived before.
+        let mut floor = now_nanos();
+        loop {
+            if self.shutdown.requested() {
+                return StreamEnd::Stopped;
+            }
+            match port.read(&mut buf) {
+                Ok(Read1::Bytes(n)) => {
+                    let t = now_nanos();
+                    let arrival = Arrival {
+                        t_read_nanos: t,
+                        t_floor_nanos: floor,
+                    };
+                    // A full buffer may have left bytes behind: no floor then.
+                    floor = if n < buf.len() { t } else { 0 };
+                    let before = self.parser.counters().records;
+                    let Self {
+                        parser,
+                        publisher,
+                        counters,
+                        stamp,
+                        published_station,
+                        ..
+                    } = self;
+                    parser.feed(&buf[..n], arrival, |r| {
+                        publish(
+                            publisher,
+                            counters,
+                            published_station,
+                            stamp,
+                            &r,
+                            &mut summary,
+                        )
+                    });
+                    let got = self.parser.counters().records - before;
+                    if got > 0 {
+                        self.phase_records += got;
+                        last_record = Instant::now();
+                    }
+                }
+                Ok(Read1::Nothing) => floor = now_nanos(),
+                Err(e) => return StreamEnd::Lost(e),
+            }
+            if last_record.elapsed() > watchdog {
+                return StreamEnd::Stalled;
+            }
+            if let Some(rate) = summary.due() {
+                self.log_summary(rate);
+            }
+        }
+    }
+
+    fn log_summary(&self, rate_hz: f64) {
+        let p = self.parser.counters();
+        let c = &self.counters;
+        tracing::info!(
+            rate_hz = format_args!("{rate_hz:.1}"),
+            published = c.published,
+            errors = p.rejected + c.publish_failed,
+            resyncs = p.resyncs,
+            skipped_bytes = p.bytes_skipped,
+            reconnects = c.reconnects,
+            flagged = c.flagged,
+            ignored = c.ignored,
+            publish_failed = c.publish_failed,
+            "fastrak"
+        );
+    }
+}
+
+/// How a record's stamps are derived from its first byte's arrival.
+#[derive(Debug, Clone, Copy)]
+pub struct StampRule {
+    /// Wire time of one byte.
+    pub byte_nanos: u64,
+    /// The unit's own delay from measurement to output.
+    pub device_latency_nanos: u64,
+    /// Wire time of a whole record.
+    pub transit_nanos: u64,
+}
+
+impl StampRule {
+    /// The stamps of a record whose first byte arrived at `t_first_byte`:
+    /// `t_read` is that arrival; the unit started sending one byte time
+    /// earlier, and measured `device_latency` before that.
+    pub fn stamps(&self, t_first_byte_nanos: u64) -> Stamps {
+        Stamps {
+            t_sample_nanos: t_first_byte_nanos
+                .saturating_sub(self.byte_nanos)
+                .saturating_sub(self.device_latency_nanos),
+            t_read_nanos: t_first_byte_nanos,
+            transit_nanos: self.transit_nanos,
+            t_device_nanos: 0,
+        }
+    }
+}
+
+/// The raw sample of a record: station `n` is sensor `n - 1`.
+pub fn sample_of(r: &Record) -> RawSample {
+    let mut s = RawSample::new(
+        u16::from(r.station.saturating_sub(1)),
+        Measurement::Pose(Pose6 {
+            pos_m: r.pos_m,
+            wxyz: r.wxyz,
+        }),
+    );
+    s.device_status = u32::from(r.status);
+    s
+}
+
+fn publish<S: Service>(
+    publisher: &mut RawPublisher<S>,
+    counters: &mut DriverCounters,
+    stations: &[bool],
+    stamp: &StampRule,
+    r: &Record,
+    summary: &mut Summary,
+) {
+    if !stations
+        .get(usize::from(r.station))
+        .copied()
+        .unwrap_or(false)
+    {
+        counters.ignored += 1;
+        return;
+    }
+    if r.status != b' ' {
+        counters.flagged += 1;
+    }
+    match publisher.publish(stamp.stamps(r.t_first_byte_nanos), &sample_of(r)) {
+        Ok(_) => {
+            counters.published += 1;
+            summary.count();
+        }
+        Err(_) => counters.publish_failed += 1,
+    }
+}
+
+/// `e` and its sources, joined with ": ".
+pub fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut src = e.source();
+    while let Some(c) = src {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        src = c.source();
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_up_to_the_limit_and_resets() {
+        let mut b = Backoff::new(Duration::from_millis(250), Duration::from_secs(1));
+        let waits: Vec<_> = (0..5).map(|_| b.next_wait().as_millis()).collect();
+        assert_eq!(waits, [250, 500, 1000, 1000, 1000]);
+        b.reset();
+        assert_eq!(b.next_wait().as_millis(), 250);
+    }
+
+    #[test]
+    fn stamps_subtract_one_byte_and_the_device_latency() {
+        let rule = StampRule {
+            byte_nanos: protocol::byte_nanos(38400),
+            device_latency_nanos: 4_000_000,
+            transit_nanos: protocol::record_transit_nanos(38400),
+        };
+        let s = rule.stamps(1_000_000_000);
+        assert_eq!(s.t_read_nanos, 1_000_000_000);
+        assert_eq!(s.t_sample_nanos, 1_000_000_000 - 260_416 - 4_000_000);
+        assert_eq!(s.transit_nanos, 8_333_333);
+        assert_eq!(rule.stamps(5).t_sample_nanos, 0);
+    }
+
+    #[test]
+    fn station_is_sensor_minus_one_and_status_is_kept() {
+        let r = Record {
+            station: 3,
+            status: b'E',
+            pos_m: [0.1, 0.2, 0.3],
+            wxyz: [1.0, 0.0, 0.0, 0.0],
+            t_first_byte_nanos: 7,
+        };
+        let s = sample_of(&r);
+        assert_eq!(s.sensor, 2);
+        assert_eq!(s.device_status, u32::from(b'E'));
+        assert_eq!(
+            s.measurement(),
+            Ok(Measurement::Pose(Pose6 {
+                pos_m: [0.1, 0.2, 0.3],
+                wxyz: [1.0, 0.0, 0.0, 0.0]
+            }))
+        );
+    }
+}
