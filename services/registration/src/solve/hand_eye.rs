@@ -13,7 +13,10 @@
 //! rotation rows by their least-squares null vector (the Kronecker-product
 //! method), scaled to determinant 1 and projected onto rotations, then
 //! refined by alternating the two closed-form rotation updates of
-//! `Σ ‖R_ai·R_x − R_z·R_bi‖²`; the translations by linear least squares.
+//! `Σ ‖R_ai·R_x − R_z·R_bi‖²` (so the result is a stationary point of the
+//! rotation-constrained problem; in the `accuracy` example this changes the
+//! errors by less than the printed digits); the translations by linear
+//! least squares.
 //!
 //! The paper's condition: the sensors must undergo at least two motions with
 //! non-parallel rotation axes, else `X` and `Z` are not unique. It is checked
@@ -462,7 +465,17 @@ pub(crate) mod tests {
             let mut rng = StdRng::seed_from_u64(seed);
             let (x, z) = (pose(xt, xr), pose(zt, zr));
             let data = pairs(&mut rng, &x, &z, n, 0.0, 0.0);
-            let got = solve_hand_eye(&data, &HandEyeOptions::default()).unwrap();
+            let got = match solve_hand_eye(&data, &HandEyeOptions::default()) {
+                Ok(got) => got,
+                // A few random poses can all turn about similar axes; that
+                // refusal must be honest, and the case says nothing more.
+                Err(HandEyeError::ParallelAxes { widest_axis_angle_deg, .. }) => {
+                    prop_assert!(widest_axis_angle_deg < 10.0);
+                    prop_assert!(n < 8, "{n} random poses with parallel axes");
+                    return Ok(());
+                }
+                Err(e) => return Err(TestCaseError::fail(e.to_string())),
+            };
             prop_assert!(diff(&got.sensor_a_from_sensor_b, &x) < 1e-9);
             prop_assert!(diff(&got.a_from_b, &z) < 1e-9);
             prop_assert!(got.max_m < 1e-9 && got.max_deg < 1e-6);

@@ -3,8 +3,9 @@
 //! Two rigidly joined sensors turn at the same angular speed whatever the
 //! frames of their tracking systems, so the offset between the two clocks is
 //! where the angular speeds of the two streams correlate best. Both speeds
-//! are resampled onto a common grid, smoothed, and compared by normalised
-//! cross-correlation over the search range; the peak is refined to a
+//! are measured on a common time grid (each over a short centred baseline
+//! of interpolated poses, which averages out tracker noise) and compared by
+//! normalised cross-correlation over the search range; the peak is refined to a
 //! fraction of a grid step by a parabola through it and its neighbours.
 //!
 //! A skew of a few tens of milliseconds silently spoils a hand-eye
@@ -43,9 +44,9 @@ pub struct TimeOffsetOptions {
     /// Offsets from `−max_offset_s` to `+max_offset_s` are searched.
     /// Default 0.5 s.
     pub max_offset_s: f64,
-    /// Width of the moving average applied to the angular speeds, seconds
-    /// (0: none). Default 25 ms.
-    pub smoothing_s: f64,
+    /// Baseline over which the angular speed is measured (see
+    /// [`angular_speed`]), seconds. Default 50 ms.
+    pub speed_baseline_s: f64,
     /// The streams must overlap at least this long at every offset
     /// searched, seconds. Default 2 s.
     pub min_overlap_s: f64,
@@ -59,7 +60,7 @@ impl Default for TimeOffsetOptions {
         Self {
             grid_step_s: 0.005,
             max_offset_s: 0.5,
-            smoothing_s: 0.025,
+            speed_baseline_s: 0.05,
             min_overlap_s: 2.0,
             min_correlation: 0.5,
         }
@@ -179,21 +180,19 @@ fn check_stream(stream: Stream, poses: &[TimedPose]) -> Result<(), TimeOffsetErr
     Ok(())
 }
 
-/// Angular speed between consecutive samples, `(t_mid_s, rad_per_s)`, at
-/// the midpoints of the sample intervals. The stream must be sorted.
-pub fn angular_speed(poses: &[TimedPose]) -> Vec<(f64, f64)> {
-    poses
-        .windows(2)
-        .map(|w| {
-            let dt = w[1].t_s - w[0].t_s;
-            let angle = w[0].pose.rotation.angle_to(&w[1].pose.rotation);
-            (0.5 * (w[0].t_s + w[1].t_s), angle / dt)
-        })
-        .collect()
+/// Angular speed of a sorted stream at `t_s`, rad/s, measured over a
+/// centred baseline: the angle between the (interpolated) poses at
+/// `t_s ∓ baseline_s/2`, divided by `baseline_s`. `None` if that interval is
+/// not inside the stream. A longer baseline averages out more tracker noise
+/// (and does not bias the magnitude the way smoothing noisy per-sample
+/// speeds would); it must stay short against the motion.
+pub fn angular_speed(stream: &[TimedPose], t_s: f64, baseline_s: f64) -> Option<f64> {
+    let before = pose_at(stream, t_s - 0.5 * baseline_s)?;
+    let after = pose_at(stream, t_s + 0.5 * baseline_s)?;
+    Some(before.rotation.angle_to(&after.rotation) / baseline_s)
 }
 
-/// A series resampled on the grid `t0 + j·h` for `j` in
-/// `first .. first + values.len()`.
+/// A series on the grid `t0 + j·h` for `j` in `first .. first + values.len()`.
 struct Gridded {
     first: i64,
     values: Vec<f64>,
@@ -205,49 +204,32 @@ impl Gridded {
     }
 }
 
-/// Linear interpolation of `series` (sorted by time) onto the grid points
-/// inside its time range, then a centred moving average of `width` points.
-fn resample(series: &[(f64, f64)], t0: f64, h: f64, width: usize) -> Gridded {
-    let (Some(start), Some(end)) = (series.first(), series.last()) else {
-        return Gridded {
-            first: 0,
-            values: Vec::new(),
-        };
+/// The angular speed of a stream at the grid points where its baseline
+/// fits inside the stream (one contiguous run).
+fn speed_on_grid(stream: &[TimedPose], t0: f64, h: f64, baseline_s: f64) -> Gridded {
+    let mut grid = Gridded {
+        first: 0,
+        values: Vec::new(),
     };
-    let first = ((start.0 - t0) / h).ceil() as i64;
-    let last = ((end.0 - t0) / h).floor() as i64;
-    let mut values = Vec::with_capacity(usize::try_from(last - first + 1).unwrap_or(0));
-    let mut k = 0;
-    for j in first..=last {
-        let t = t0 + j as f64 * h;
-        while k + 2 < series.len() && series[k + 1].0 < t {
-            k += 1;
+    let (Some(start), Some(end)) = (stream.first(), stream.last()) else {
+        return grid;
+    };
+    let half = 0.5 * baseline_s;
+    let lo = ((start.t_s + half - t0) / h).floor() as i64;
+    let hi = ((end.t_s - half - t0) / h).ceil() as i64;
+    for j in lo..=hi {
+        match angular_speed(stream, t0 + j as f64 * h, baseline_s) {
+            Some(v) => {
+                if grid.values.is_empty() {
+                    grid.first = j;
+                }
+                grid.values.push(v);
+            }
+            None if grid.values.is_empty() => {}
+            None => break,
         }
-        let (a, b) = (series[k], series[(k + 1).min(series.len() - 1)]);
-        let v = if b.0 > a.0 {
-            let s = ((t - a.0) / (b.0 - a.0)).clamp(0.0, 1.0);
-            a.1 + s * (b.1 - a.1)
-        } else {
-            a.1
-        };
-        values.push(v);
     }
-    if width > 1 && values.len() > width {
-        let half = width / 2;
-        let mut prefix = vec![0.0; values.len() + 1];
-        for (i, v) in values.iter().enumerate() {
-            prefix[i + 1] = prefix[i] + v;
-        }
-        let n = values.len();
-        values = (0..n)
-            .map(|i| {
-                let lo = i.saturating_sub(half);
-                let hi = (i + half + 1).min(n);
-                (prefix[hi] - prefix[lo]) / (hi - lo) as f64
-            })
-            .collect();
-    }
-    Gridded { first, values }
+    grid
 }
 
 /// Normalised cross-correlation of `a[j]` with `b[j + lag]` over their
@@ -303,7 +285,7 @@ pub fn estimate_time_offset(
     let non_negative = |v: f64| v.is_finite() && v >= 0.0;
     let usable = positive(options.grid_step_s)
         && positive(options.max_offset_s)
-        && non_negative(options.smoothing_s)
+        && positive(options.speed_baseline_s)
         && non_negative(options.min_overlap_s)
         && !options.min_correlation.is_nan();
     if !usable {
@@ -312,10 +294,9 @@ pub fn estimate_time_offset(
     check_stream(Stream::A, a)?;
     check_stream(Stream::B, b)?;
     let h = options.grid_step_s;
-    let width = ((options.smoothing_s / h).round() as usize) | 1;
     let t0 = a[0].t_s;
-    let ga = resample(&angular_speed(a), t0, h, width);
-    let gb = resample(&angular_speed(b), t0, h, width);
+    let ga = speed_on_grid(a, t0, h, options.speed_baseline_s);
+    let gb = speed_on_grid(b, t0, h, options.speed_baseline_s);
     // A flat or (numerically) still stream has nothing to correlate.
     for (stream, g) in [(Stream::A, &ga), (Stream::B, &gb)] {
         let mean = g.values.iter().sum::<f64>() / g.values.len().max(1) as f64;
