@@ -33,7 +33,7 @@ pub use glasses::{
     mount_offset_eq9, register_system_and_glasses,
 };
 pub use hand_eye::{
-    HandEye, HandEyeError, HandEyeOptions, HandEyePair, MotionCheck, solve_hand_eye,
+    HandEye, HandEyeError, HandEyeOptions, HandEyePair, MotionCheck, check_motions, solve_hand_eye,
 };
 pub use known_point::{KnownPoint, KnownPointError, Length, LengthError, parse_length_m};
 pub use multipoint::{
@@ -41,5 +41,6 @@ pub use multipoint::{
     fit_points, fit_poses,
 };
 pub use time_offset::{
-    TimeOffset, TimeOffsetError, TimeOffsetOptions, estimate_time_offset, pair_streams, pose_at,
+    Stream, TimeOffset, TimeOffsetError, TimeOffsetOptions, angular_speed, estimate_time_offset,
+    pair_streams, pose_at,
 };
