@@ -277,7 +277,7 @@ fn registration_table(rng: &mut StdRng, human: &Human, title: &str) -> Res<()> {
          (on the screen), and of its rotation: mean / p95.\n"
     );
     println!(
-        "| method | centre, mm | 0.3 m off-axis, mm | rotation, ° | note |\n|---|---|---|---|---|---|"
+        "| method | centre, mm | 0.3 m off-axis, mm | rotation, ° | note |\n|---|---|---|---|---|"
     );
     row("(a) single sample (paper)", &single, "1 hold");
     row(
