@@ -1,0 +1,633 @@
+//! Read trackbus poses from shared memory.
+//!
+//! ```no_run
+//! use std::time::Duration;
+//!
+//! // Join the bus named by TRACKBUS_BUS (default "trackbus").
+//! let bus = trackbus_client::Bus::from_env()?;
+//! // Wait up to 5 s for the fusion service to publish the target.
+//! let mut head = bus.wait_for_target("head", Duration::from_secs(5))?;
+//! loop {
+//!     // Once per frame: the newest pose, never torn, no system call.
+//!     if let Some(r) = head.latest() {
+//!         let eyes = r.eyes();
+//!         println!("{:?} age {:?} eyes {:?}", r.state(), r.age(), eyes);
+//!     }
+//!     std::thread::sleep(Duration::from_millis(11));
+//! #   break;
+//! }
+//! # Ok::<(), trackbus_client::ClientError>(())
+//! ```
+//!
+//! A reader keeps working when drivers restart or are swapped and when the
+//! fusion service restarts: it sees the pose go stale (its age grows past
+//! [`Pose::stale_after_nanos`]) and then fresh again, without reopening.
+//!
+//! This crate links only the schema, iceoryx2 and nalgebra: no async
+//! runtime, no CLI parser, no logging subscriber, nothing of the drivers.
+
+use std::time::Duration;
+
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::{CallbackProgression, NodeBuilder, NodeName, SignalHandlingMode, ipc};
+use iceoryx2::service::Service;
+use iceoryx2::service::builder::event::EventOpenError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
+use nalgebra::{Isometry3, Point3};
+use trackbus_schema::{
+    BUS_ENV, BusName, BusStatus, DEFAULT_BUS, Name, NameError, Pose, PoseHeader, PoseState,
+    explain, now_nanos,
+};
+
+pub use trackbus_schema;
+
+/// Why a reader cannot do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The bus name is not valid.
+    #[error("invalid bus name")]
+    Bus(#[source] NameError),
+    /// The target name is not valid.
+    #[error("invalid target name")]
+    TargetName(#[source] NameError),
+    /// The process could not join the bus.
+    #[error("cannot join bus {bus}: {detail}; all processes of a bus must run as the same user")]
+    Join {
+        /// The bus.
+        bus: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Nothing publishes this target.
+    #[error(
+        "target {target:?} is not published on bus {bus} (targets there now: {known}); is the fusion service running, and is the target in lab.toml?"
+    )]
+    TargetNotFound {
+        /// The target asked for.
+        target: String,
+        /// The bus.
+        bus: String,
+        /// Targets that are published.
+        known: String,
+    },
+    /// A service exists but cannot be opened.
+    #[error("cannot open {service}: {hint}")]
+    Open {
+        /// The service.
+        service: String,
+        /// What it means and what to do.
+        hint: &'static str,
+    },
+    /// A port cannot be created (the service is full).
+    #[error("cannot read {service}: {detail}; raise [fusion] max_readers in lab.toml")]
+    Port {
+        /// The service.
+        service: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Waiting for an update failed.
+    #[error("waiting for an update failed: {0}")]
+    Wait(String),
+}
+
+/// A connection to one bus. Open targets from it; it can be dropped only
+/// after them.
+pub struct Bus<S: Service = ipc::Service> {
+    name: BusName,
+    node: Node<S>,
+}
+
+impl<S: Service> std::fmt::Debug for Bus<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bus").field("name", &self.name).finish()
+    }
+}
+
+impl Bus<ipc::Service> {
+    /// Joins the bus named by `TRACKBUS_BUS`, or `trackbus`.
+    pub fn from_env() -> Result<Self, ClientError> {
+        let name = std::env::var(BUS_ENV).unwrap_or_else(|_| DEFAULT_BUS.to_owned());
+        Self::open(&name)
+    }
+
+    /// Joins bus `name`.
+    pub fn open(name: &str) -> Result<Self, ClientError> {
+        Self::join(name, "client")
+    }
+
+    /// Joins bus `name` with a node name of your choice (shown by `trackbus status`).
+    pub fn open_as(name: &str, node_name: &str) -> Result<Self, ClientError> {
+        Self::join(name, node_name)
+    }
+}
+
+impl<S: Service> Bus<S> {
+    /// Joins bus `name` over the iceoryx2 service variant `S` (`ipc::Service`
+    /// between processes, `local::Service` inside one process for tests).
+    pub fn join(name: &str, node_name: &str) -> Result<Self, ClientError> {
+        let name = BusName::new(name).map_err(ClientError::Bus)?;
+        let fail = |detail: String| ClientError::Join {
+            bus: name.to_string(),
+            detail,
+        };
+        let node_name = NodeName::new(node_name).map_err(|e| fail(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&name.iceoryx_config())
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<S>()
+            .map_err(|e| fail(format!("{e:?}")))?;
+        Ok(Self { name, node })
+    }
+
+    /// The bus name.
+    pub fn name(&self) -> &BusName {
+        &self.name
+    }
+
+    /// The underlying iceoryx2 node, for tools that need more.
+    pub fn node(&self) -> &Node<S> {
+        &self.node
+    }
+
+    /// Names of the targets published on the bus now.
+    pub fn targets(&self) -> Vec<String> {
+        let prefix = format!("{}/{}/pose/", self.name, trackbus_schema::LAYOUT_VERSION);
+        let mut out = Vec::new();
+        let _ = S::list(self.node.config(), |details| {
+            if let Some(t) = details.static_details.name().as_str().strip_prefix(&prefix)
+                && !out.iter().any(|o| o == t)
+            {
+                out.push(t.to_owned());
+            }
+            CallbackProgression::Continue
+        });
+        out.sort();
+        out
+    }
+
+    /// Opens the latest pose of `target`. Fails with
+    /// [`ClientError::TargetNotFound`] if nothing publishes it.
+    pub fn target(&self, target: &str) -> Result<LatestPose<S>, ClientError> {
+        let t = Name::new(target).map_err(ClientError::TargetName)?;
+        let name = self
+            .name
+            .pose_service(&t)
+            .map_err(ClientError::TargetName)?;
+        let service = match self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<Pose>()
+            .user_header::<PoseHeader>()
+            .open()
+        {
+            Ok(s) => s,
+            Err(PublishSubscribeOpenError::DoesNotExist) => {
+                let known = self.targets();
+                return Err(ClientError::TargetNotFound {
+                    target: target.to_owned(),
+                    bus: self.name.to_string(),
+                    known: if known.is_empty() {
+                        "none".into()
+                    } else {
+                        known.join(", ")
+                    },
+                });
+            }
+            Err(e) => {
+                return Err(ClientError::Open {
+                    service: name.to_string(),
+                    hint: explain::pubsub_open(e),
+                });
+            }
+        };
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| ClientError::Port {
+                service: name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        let event =
+            self.node
+                .service_builder(&name)
+                .event()
+                .open()
+                .map_err(|e: EventOpenError| ClientError::Open {
+                    service: format!("{name} (event)"),
+                    hint: explain::event_open(e),
+                })?;
+        Ok(LatestPose {
+            event,
+            service_name: name,
+            subscriber,
+            listener: None,
+            last: None,
+            last_waited: None,
+        })
+    }
+
+    /// Like [`Bus::target`], but waits up to `timeout` for the target to
+    /// appear (a renderer started before the fusion service).
+    pub fn wait_for_target(
+        &self,
+        target: &str,
+        timeout: Duration,
+    ) -> Result<LatestPose<S>, ClientError> {
+        let deadline = now_nanos() + timeout.as_nanos() as u64;
+        loop {
+            match self.target(target) {
+                Err(ClientError::TargetNotFound { .. }) if now_nanos() < deadline => {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                other => return other,
+            }
+        }
+    }
+
+    /// Opens the stream of every pose of every target, in order.
+    pub fn pose_stream(&self) -> Result<PoseStream<S>, ClientError> {
+        let name = self
+            .name
+            .pose_stream_service()
+            .map_err(ClientError::TargetName)?;
+        let open_err = |e: PublishSubscribeOpenError| ClientError::Open {
+            service: name.to_string(),
+            hint: explain::pubsub_open(e),
+        };
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<Pose>()
+            .user_header::<PoseHeader>()
+            .open()
+            .map_err(open_err)?;
+        let buffer = iceoryx2::service::port_factory::PortFactory::static_config(&service)
+            .subscriber_max_buffer_size();
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| ClientError::Port {
+                service: name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        let listener = open_listener(&self.node, &name)?;
+        Ok(PoseStream {
+            subscriber,
+            listener,
+        })
+    }
+
+    /// Opens the bus status published by the fusion service.
+    pub fn status(&self) -> Result<StatusReader<S>, ClientError> {
+        let name = self
+            .name
+            .status_service()
+            .map_err(ClientError::TargetName)?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<BusStatus>()
+            .open()
+            .map_err(|e| ClientError::Open {
+                service: name.to_string(),
+                hint: explain::pubsub_open(e),
+            })?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| ClientError::Port {
+                service: name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(StatusReader { subscriber })
+    }
+}
+
+fn open_listener<S: Service>(
+    node: &Node<S>,
+    name: &iceoryx2::prelude::ServiceName,
+) -> Result<Listener<S>, ClientError> {
+    let event = node
+        .service_builder(name)
+        .event()
+        .open()
+        .map_err(|e: EventOpenError| ClientError::Open {
+            service: format!("{name} (event)"),
+            hint: explain::event_open(e),
+        })?;
+    event
+        .listener_builder()
+        .create()
+        .map_err(|e| ClientError::Port {
+            service: format!("{name} (event)"),
+            detail: format!("{e:?}"),
+        })
+}
+
+/// A pose as a reader got it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseReading {
+    /// The pose.
+    pub pose: Pose,
+    /// Its stamps.
+    pub header: PoseHeader,
+    /// When this reader looked at it (monotonic ns).
+    pub t_read_nanos: u64,
+}
+
+impl PoseReading {
+    /// Time since the physical measurement the pose comes from.
+    pub fn age(&self) -> Duration {
+        Duration::from_nanos(self.t_read_nanos.saturating_sub(self.header.t_sample_nanos))
+    }
+
+    /// The state as the reader should treat it: the fusion service's state,
+    /// made `Stale` once the pose is older than its `stale_after_nanos`
+    /// (the fusion service may be gone and unable to say so) and `Lost`
+    /// a second later.
+    pub fn state(&self) -> PoseState {
+        let s = self.pose.state();
+        let age = self.t_read_nanos.saturating_sub(self.header.t_sample_nanos);
+        let stale_after = self.pose.stale_after_nanos;
+        match s {
+            PoseState::Ok | PoseState::Predicted
+                if stale_after > 0 && age > stale_after + 1_000_000_000 =>
+            {
+                PoseState::Lost
+            }
+            PoseState::Ok | PoseState::Predicted if stale_after > 0 && age > stale_after => {
+                PoseState::Stale
+            }
+            other => other,
+        }
+    }
+
+    /// The pose as an isometry: display ← target.
+    pub fn isometry(&self) -> Isometry3<f64> {
+        self.pose.isometry()
+    }
+
+    /// Eye positions in display coordinates for glasses targets: `H·(∓d/2, 0, 0, 1)`
+    /// (seed 000 eq. 7–8) with the interocular distance `d` from the
+    /// registration. `None` for targets that are not glasses.
+    pub fn eyes(&self) -> Option<Eyes> {
+        let d = f64::from(self.pose.interocular_m);
+        (d > 0.0).then(|| eyes(&self.isometry(), d))
+    }
+}
+
+/// Left and right eye positions in display coordinates, metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Eyes {
+    /// Left eye.
+    pub left: Point3<f64>,
+    /// Right eye.
+    pub right: Point3<f64>,
+}
+
+/// Eye positions of a head frame `H` (origin at the mid-eye point, x towards
+/// the right eye) for interocular distance `d`: `H·(∓d/2, 0, 0, 1)`.
+pub fn eyes(h: &Isometry3<f64>, d: f64) -> Eyes {
+    Eyes {
+        left: h * Point3::new(-d / 2.0, 0.0, 0.0),
+        right: h * Point3::new(d / 2.0, 0.0, 0.0),
+    }
+}
+
+/// The latest pose of one target.
+pub struct LatestPose<S: Service = ipc::Service> {
+    event: iceoryx2::service::port_factory::event::PortFactory<S>,
+    service_name: iceoryx2::prelude::ServiceName,
+    subscriber: Subscriber<S, Pose, PoseHeader>,
+    listener: Option<Listener<S>>,
+    last: Option<(PoseHeader, Pose)>,
+    last_waited: Option<(u64, u64)>,
+}
+
+impl<S: Service> std::fmt::Debug for LatestPose<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LatestPose")
+            .field("service", &self.service_name)
+            .field("last", &self.last)
+            .finish()
+    }
+}
+
+impl<S: Service> LatestPose<S> {
+    /// The newest pose, with its age at this moment; `None` until the first
+    /// pose arrives. Reads shared memory only: no system call, no lock, and
+    /// never a torn pose. Keeps the last pose when nothing new came.
+    pub fn latest(&mut self) -> Option<PoseReading> {
+        self.pull();
+        self.last.map(|(header, pose)| PoseReading {
+            pose,
+            header,
+            t_read_nanos: now_nanos(),
+        })
+    }
+
+    fn pull(&mut self) -> bool {
+        let mut got = false;
+        // Drain: with a buffer of one this is at most the newest sample, but
+        // a publisher that restarted may leave one more.
+        while let Ok(Some(sample)) = self.subscriber.receive() {
+            self.last = Some((*sample.user_header(), *sample.payload()));
+            got = true;
+        }
+        got
+    }
+
+    /// Blocks until a pose newer than the one the previous call returned
+    /// arrives, or `timeout` passes (`Ok(None)`). Sleeps in the kernel while
+    /// waiting.
+    pub fn wait_for_update(
+        &mut self,
+        timeout: Duration,
+    ) -> Result<Option<PoseReading>, ClientError> {
+        if self.listener.is_none() {
+            // Created on first use only: every listener costs the fusion
+            // service a wake-up per pose, readers that poll should not pay it.
+            let listener =
+                self.event
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| ClientError::Port {
+                        service: format!("{} (event)", self.service_name),
+                        detail: format!("{e:?}"),
+                    })?;
+            self.listener = Some(listener);
+        }
+        let deadline = now_nanos() + timeout.as_nanos() as u64;
+        loop {
+            self.pull();
+            if let Some((h, _)) = &self.last {
+                let key = (h.fusion_session, h.seq);
+                if self.last_waited != Some(key) {
+                    self.last_waited = Some(key);
+                    return Ok(self.latest());
+                }
+            }
+            let now = now_nanos();
+            if now >= deadline {
+                return Ok(None);
+            }
+            let Some(listener) = &self.listener else {
+                return Ok(None);
+            };
+            listener
+                .timed_wait(|_| {}, Duration::from_nanos(deadline - now))
+                .map_err(|e| ClientError::Wait(format!("{e:?}")))?;
+        }
+    }
+}
+
+/// Every pose of every target, in publication order.
+pub struct PoseStream<S: Service = ipc::Service> {
+    subscriber: Subscriber<S, Pose, PoseHeader>,
+    listener: Listener<S>,
+}
+
+impl<S: Service> std::fmt::Debug for PoseStream<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PoseStream").finish()
+    }
+}
+
+impl<S: Service> PoseStream<S> {
+    /// The next pose if one is waiting (no blocking).
+    pub fn try_next(&mut self) -> Option<PoseReading> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Some(PoseReading {
+                pose: *s.payload(),
+                header: *s.user_header(),
+                t_read_nanos: now_nanos(),
+            }),
+            _ => None,
+        }
+    }
+
+    /// Sleeps until a pose may be waiting or `timeout` passes.
+    pub fn wait(&mut self, timeout: Duration) -> Result<(), ClientError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(|e| ClientError::Wait(format!("{e:?}")))
+    }
+
+    /// The next pose, waiting up to `timeout`.
+    pub fn next(&mut self, timeout: Duration) -> Result<Option<PoseReading>, ClientError> {
+        if let Some(r) = self.try_next() {
+            return Ok(Some(r));
+        }
+        self.wait(timeout)?;
+        Ok(self.try_next())
+    }
+}
+
+/// The bus status snapshot.
+pub struct StatusReader<S: Service = ipc::Service> {
+    subscriber: Subscriber<S, BusStatus, ()>,
+}
+
+impl<S: Service> std::fmt::Debug for StatusReader<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StatusReader").finish()
+    }
+}
+
+impl<S: Service> StatusReader<S> {
+    /// The newest snapshot, if one arrived since the last call.
+    pub fn try_latest(&mut self) -> Option<Box<BusStatus>> {
+        let mut last = None;
+        while let Ok(Some(s)) = self.subscriber.receive() {
+            last = Some(Box::new(*s.payload()));
+        }
+        last
+    }
+
+    /// The newest snapshot, waiting up to `timeout` for one.
+    pub fn latest(&mut self, timeout: Duration) -> Option<Box<BusStatus>> {
+        let deadline = now_nanos() + timeout.as_nanos() as u64;
+        loop {
+            if let Some(s) = self.try_latest() {
+                return Some(s);
+            }
+            if now_nanos() >= deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    #[test]
+    fn eyes_are_half_the_interocular_distance_along_head_x() {
+        // Head 0.6 m in front of the screen, turned 90° left (about +y).
+        let h = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 0.6),
+            UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::FRAC_PI_2),
+        );
+        let e = eyes(&h, 0.064);
+        // Head x now points to display -z.
+        assert!((e.left - Point3::new(0.0, 0.0, 0.632)).norm() < 1e-12);
+        assert!((e.right - Point3::new(0.0, 0.0, 0.568)).norm() < 1e-12);
+        assert!(((e.left - e.right).norm() - 0.064).abs() < 1e-12);
+    }
+
+    fn reading(state: PoseState, stale_after: u64, age: u64) -> PoseReading {
+        let mut pose = Pose::empty(Name::new("t").unwrap());
+        pose.state = state as u32;
+        pose.stale_after_nanos = stale_after;
+        let header = PoseHeader {
+            t_sample_nanos: 1_000,
+            ..PoseHeader::default()
+        };
+        PoseReading {
+            pose,
+            header,
+            t_read_nanos: 1_000 + age,
+        }
+    }
+
+    #[test]
+    fn state_turns_stale_then_lost_with_age() {
+        assert_eq!(reading(PoseState::Ok, 10_000, 5_000).state(), PoseState::Ok);
+        assert_eq!(
+            reading(PoseState::Ok, 10_000, 10_001).state(),
+            PoseState::Stale
+        );
+        assert_eq!(
+            reading(PoseState::Ok, 10_000, 1_000_010_001).state(),
+            PoseState::Lost
+        );
+        assert_eq!(
+            reading(PoseState::Stale, 10_000, 5).state(),
+            PoseState::Stale
+        );
+        assert_eq!(
+            reading(PoseState::Ok, 10_000, 5_000).age(),
+            Duration::from_nanos(5_000)
+        );
+    }
+
+    #[test]
+    fn eyes_only_for_glasses() {
+        let mut r = reading(PoseState::Ok, 1, 0);
+        assert!(r.eyes().is_none());
+        r.pose.interocular_m = 0.063;
+        let e = r.eyes().unwrap();
+        assert!(((e.right - e.left).norm() - 0.063).abs() < 1e-6);
+    }
+}

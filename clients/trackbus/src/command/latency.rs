@@ -1,0 +1,288 @@
+//! `trackbus latency`: per-stage latency of every pose, and the age of the
+//! latest pose as a renderer sees it, with a budget check.
+
+use std::collections::BTreeMap;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+use trackbus_client::Bus;
+use trackbus_schema::PoseState;
+use trackbus_support::BusArgs;
+
+use crate::stats::{Percentiles, fmt_nanos, parse_duration};
+
+/// Measure latency on a running bus: for every pose, each stage from the
+/// physical sample to this process reading it (device → driver read →
+/// publish → fusion in → fusion out → client read), and, reading the latest
+/// pose once per frame as a renderer does, how old the pose it gets is.
+///
+/// With --budget, exits with code 3 when the p99 of sample → client read
+/// exceeds it, so a lab can put it in its own checks.
+#[derive(Debug, clap::Args)]
+pub struct LatencyArgs {
+    #[command(flatten)]
+    bus: BusArgs,
+    /// Only these targets (repeatable) [default: every target]
+    #[arg(long = "target", value_name = "NAME")]
+    targets: Vec<String>,
+    /// How long to measure
+    #[arg(long, default_value = "10s", value_parser = parse_duration)]
+    duration: Duration,
+    /// Fail (exit code 3) when the p99 of sample → client read exceeds this, e.g. 40ms
+    #[arg(long, value_parser = parse_duration)]
+    budget: Option<Duration>,
+    /// Frame rate of the renderer-style reader, Hz
+    #[arg(long, default_value_t = 90.0)]
+    frame_hz: f64,
+    /// Print JSON instead of a table
+    #[arg(long)]
+    json: bool,
+}
+
+const STAGES: [&str; 6] = [
+    "sample → driver read",
+    "driver read → publish",
+    "publish → fusion in",
+    "fusion in → out",
+    "fusion out → client",
+    "sample → client (e2e)",
+];
+
+#[derive(Debug, Default)]
+struct TargetSamples {
+    stages: [Vec<u64>; 6],
+    transit: Vec<u64>,
+    renderer_age: Vec<u64>,
+}
+
+#[derive(Debug, Serialize)]
+struct StageJson {
+    stage: &'static str,
+    #[serde(flatten)]
+    p: Percentiles,
+}
+
+#[derive(Debug, Serialize)]
+struct TargetJson {
+    target: String,
+    poses: usize,
+    stages: Vec<StageJson>,
+    serial_transit_p50_ns: u64,
+    renderer_age: Percentiles,
+}
+
+#[derive(Debug, Serialize)]
+struct Report {
+    bus: String,
+    duration_s: f64,
+    budget_ns: Option<u64>,
+    over_budget: Vec<String>,
+    targets: Vec<TargetJson>,
+}
+
+pub fn run(args: LatencyArgs) -> anyhow::Result<ExitCode> {
+    let bus_name = args.bus.resolve(None).context("invalid bus name")?;
+    let bus = Bus::open_as(bus_name.as_str(), "latency")?;
+    let mut stream = bus
+        .pose_stream()
+        .with_context(|| format!("cannot read poses on bus {bus_name}"))?;
+    let wanted = if args.targets.is_empty() {
+        bus.targets()
+    } else {
+        args.targets.clone()
+    };
+    if wanted.is_empty() {
+        anyhow::bail!("no target is published on bus {bus_name}; is `trackbus up` running?");
+    }
+    let samples: Arc<Mutex<BTreeMap<String, TargetSamples>>> = Arc::default();
+    let stop = Arc::new(AtomicBool::new(false));
+
+    // The renderer-style reader: its own thread, its own ports.
+    let renderer = {
+        let (samples, stop, bus_name, wanted) = (
+            samples.clone(),
+            stop.clone(),
+            bus_name.to_string(),
+            wanted.clone(),
+        );
+        let period = Duration::from_secs_f64(1.0 / args.frame_hz.clamp(1.0, 10_000.0));
+        std::thread::spawn(move || -> anyhow::Result<()> {
+            let bus = Bus::open_as(&bus_name, "latency-renderer")?;
+            let mut readers = Vec::new();
+            for t in &wanted {
+                readers.push((t.clone(), bus.target(t)?));
+            }
+            let mut next = Instant::now();
+            while !stop.load(Ordering::Relaxed) {
+                for (name, r) in &mut readers {
+                    if let Some(p) = r.latest()
+                        && p.state() == PoseState::Ok
+                        && let Ok(mut m) = samples.lock()
+                    {
+                        m.entry(name.clone())
+                            .or_default()
+                            .renderer_age
+                            .push(p.age().as_nanos() as u64);
+                    }
+                }
+                next += period;
+                std::thread::sleep(next.saturating_duration_since(Instant::now()));
+            }
+            Ok(())
+        })
+    };
+
+    if !args.json {
+        eprintln!(
+            "measuring {} on bus {bus_name} for {:?}...",
+            wanted.join(", "),
+            args.duration
+        );
+    }
+    let end = Instant::now() + args.duration;
+    while Instant::now() < end {
+        let Some(first) = stream.next(Duration::from_millis(50))? else {
+            continue;
+        };
+        let Ok(mut m) = samples.lock() else { break };
+        let mut r = Some(first);
+        while let Some(p) = r {
+            let name = p.pose.target.as_str();
+            if p.pose.state() == PoseState::Ok && wanted.iter().any(|w| w == name) {
+                let h = &p.header;
+                let e = m.entry(name.to_owned()).or_default();
+                let d = |a: u64, b: u64| b.saturating_sub(a);
+                let v = [
+                    d(h.t_sample_nanos, h.t_read_nanos),
+                    d(h.t_read_nanos, h.t_publish_nanos),
+                    d(h.t_publish_nanos, h.t_fusion_in_nanos),
+                    d(h.t_fusion_in_nanos, h.t_fusion_out_nanos),
+                    d(h.t_fusion_out_nanos, p.t_read_nanos),
+                    d(h.t_sample_nanos, p.t_read_nanos),
+                ];
+                for (k, x) in v.into_iter().enumerate() {
+                    e.stages[k].push(x);
+                }
+                e.transit.push(h.transit_nanos);
+            }
+            r = stream.try_next();
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    match renderer.join() {
+        Ok(Err(e)) => return Err(e.context("the renderer-style reader failed")),
+        Err(_) => anyhow::bail!("the renderer-style reader panicked"),
+        Ok(Ok(())) => {}
+    }
+
+    let mut map = samples.lock().map_err(|_| anyhow::anyhow!("poisoned"))?;
+    let mut report = Report {
+        bus: bus_name.to_string(),
+        duration_s: args.duration.as_secs_f64(),
+        budget_ns: args.budget.map(|b| b.as_nanos() as u64),
+        over_budget: Vec::new(),
+        targets: Vec::new(),
+    };
+    for name in &wanted {
+        let Some(s) = map.get_mut(name) else {
+            report.targets.push(TargetJson {
+                target: name.clone(),
+                poses: 0,
+                stages: Vec::new(),
+                serial_transit_p50_ns: 0,
+                renderer_age: Percentiles::default(),
+            });
+            continue;
+        };
+        let stages: Vec<StageJson> = STAGES
+            .iter()
+            .zip(s.stages.iter_mut())
+            .map(|(stage, v)| StageJson {
+                stage,
+                p: Percentiles::of(v),
+            })
+            .collect();
+        let e2e = stages[5].p;
+        if let Some(b) = report.budget_ns
+            && (e2e.n == 0 || e2e.p99 > b)
+        {
+            report.over_budget.push(name.clone());
+        }
+        report.targets.push(TargetJson {
+            target: name.clone(),
+            poses: e2e.n,
+            serial_transit_p50_ns: Percentiles::of(&mut s.transit).p50,
+            renderer_age: Percentiles::of(&mut s.renderer_age),
+            stages,
+        });
+    }
+    drop(map);
+
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_table(&report);
+    }
+    if report.targets.iter().all(|t| t.poses == 0) {
+        anyhow::bail!(
+            "no fresh pose arrived in {:?}: are the drivers streaming?",
+            args.duration
+        );
+    }
+    if !report.over_budget.is_empty() {
+        eprintln!(
+            "over budget {}: p99 of sample → client exceeds it for {}",
+            fmt_nanos(report.budget_ns.unwrap_or(0)),
+            report.over_budget.join(", ")
+        );
+        return Ok(ExitCode::from(3));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_table(r: &Report) {
+    for t in &r.targets {
+        println!("\ntarget {}  ({} poses)", t.target, t.poses);
+        if t.poses == 0 {
+            println!("  no fresh pose arrived");
+            continue;
+        }
+        println!(
+            "  {:<24} {:>10} {:>10} {:>10} {:>10} {:>10}",
+            "stage", "p50", "p90", "p99", "p99.9", "max"
+        );
+        let row = |name: &str, p: &Percentiles| {
+            println!(
+                "  {:<24} {:>10} {:>10} {:>10} {:>10} {:>10}",
+                name,
+                fmt_nanos(p.p50),
+                fmt_nanos(p.p90),
+                fmt_nanos(p.p99),
+                fmt_nanos(p.p999),
+                fmt_nanos(p.max)
+            );
+        };
+        for s in &t.stages {
+            row(s.stage, &s.p);
+        }
+        row("renderer sees age", &t.renderer_age);
+        if t.serial_transit_p50_ns > 0 {
+            println!(
+                "  (serial transit included in the first stage: {})",
+                fmt_nanos(t.serial_transit_p50_ns)
+            );
+        }
+    }
+    if let Some(b) = r.budget_ns {
+        let verdict = if r.over_budget.is_empty() {
+            "within"
+        } else {
+            "OVER"
+        };
+        println!("\nbudget {}: {verdict}", fmt_nanos(b));
+    }
+}

@@ -1,0 +1,459 @@
+//! `trackbus up`: run a lab — the fusion service and one process per device
+//! — supervise it, show it live, apply lab file changes, stop it cleanly.
+
+use std::collections::VecDeque;
+use std::ffi::OsString;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use trackbus_client::Bus;
+use trackbus_support::lab::{DEMO_LAB, DEMO_REGISTRATION, Lab};
+use trackbus_support::{BusArgs, Shutdown};
+
+use crate::monitor::spawn_stream_reader;
+use crate::runtime;
+use crate::screen::{ProcRow, render_procs, render_status};
+use crate::supervisor::{Proc, ProcSpec, ProcState, find_binary};
+
+/// Run a lab: the fusion service and one driver process per device.
+///
+/// With no LAB file, runs the embedded demo lab of three simulated trackers
+/// (`--print-demo` prints it, to start a lab of your own). Crashed processes
+/// are restarted with backoff; when the lab file changes, only what changed
+/// is restarted; Ctrl-C stops everything.
+#[derive(Debug, clap::Args)]
+pub struct UpArgs {
+    /// Lab file [default: the embedded demo lab]
+    #[arg(value_name = "LAB.TOML")]
+    lab: Option<PathBuf>,
+    #[command(flatten)]
+    bus: BusArgs,
+    /// Validate the lab file (and that every driver program exists), then exit
+    #[arg(long)]
+    check: bool,
+    /// Print the embedded demo lab and exit
+    #[arg(long)]
+    print_demo: bool,
+    /// Don't draw the live screen; print a status line every few seconds
+    #[arg(long)]
+    no_ui: bool,
+    /// Stop by itself after this long (e.g. 30s); for scripts and tests
+    #[arg(long, value_name = "DURATION", value_parser = crate::stats::parse_duration)]
+    run_for: Option<Duration>,
+}
+
+struct Running {
+    lab: Lab,
+    lab_path: PathBuf,
+    bus: String,
+    log_dir: PathBuf,
+    procs: Vec<Proc>,
+    messages: VecDeque<String>,
+}
+
+fn fingerprint<T: serde::Serialize>(v: &T) -> String {
+    toml::to_string(v).unwrap_or_default()
+}
+
+fn fusion_fingerprint(lab: &Lab) -> String {
+    // The fusion service depends on the targets, its own section, the
+    // registration path and which devices exist with which system.
+    let devices: Vec<(String, String)> = lab
+        .devices
+        .iter()
+        .filter(|d| d.config.enabled)
+        .map(|d| {
+            (
+                d.id.to_string(),
+                d.config.system_or(d.id.as_str()).to_owned(),
+            )
+        })
+        .collect();
+    let targets: Vec<String> = lab
+        .targets
+        .iter()
+        .map(|t| format!("{}={}", t.name, fingerprint(&t.config)))
+        .collect();
+    format!(
+        "{}|{}|{:?}|{:?}|{}",
+        fingerprint(&lab.fusion),
+        fingerprint(&lab.lab),
+        devices,
+        targets,
+        lab.registration_path().display()
+    )
+}
+
+/// The processes a lab needs, fusion first.
+fn specs(lab: &Lab, lab_path: &Path, bus: &str) -> anyhow::Result<Vec<ProcSpec>> {
+    let mut out = vec![ProcSpec {
+        key: "fusion".into(),
+        kind: "fusion".into(),
+        program: find_binary("trackbus-fusion").map_err(anyhow::Error::msg)?,
+        args: vec![
+            "--bus".into(),
+            bus.into(),
+            "--config".into(),
+            lab_path.into(),
+        ],
+        fingerprint: fusion_fingerprint(lab),
+    }];
+    for d in lab.devices.iter().filter(|d| d.config.enabled) {
+        let kind = d.config.kind();
+        let (program, mut args): (PathBuf, Vec<OsString>) = match kind.binary() {
+            Some(b) => (find_binary(b).map_err(anyhow::Error::msg)?, Vec::new()),
+            None => {
+                let command = d
+                    .config
+                    .command
+                    .clone()
+                    .context("driver = \"exec\" without command")?;
+                let resolved = if command.components().count() > 1 {
+                    lab.resolve(&command)
+                } else {
+                    command
+                };
+                (resolved, d.config.args.iter().map(OsString::from).collect())
+            }
+        };
+        args.extend([
+            "--bus".into(),
+            bus.into(),
+            "--device-id".into(),
+            d.id.as_str().into(),
+            "--config".into(),
+            lab_path.into(),
+        ]);
+        out.push(ProcSpec {
+            key: d.id.to_string(),
+            kind: kind.as_str().to_owned(),
+            program,
+            args,
+            fingerprint: fingerprint(&d.config),
+        });
+    }
+    Ok(out)
+}
+
+fn file_stamp(path: &Path) -> Option<(std::time::SystemTime, u64)> {
+    let m = std::fs::metadata(path).ok()?;
+    Some((m.modified().ok()?, m.len()))
+}
+
+pub fn run(args: UpArgs) -> anyhow::Result<()> {
+    if args.print_demo {
+        print!("{DEMO_LAB}");
+        return Ok(());
+    }
+    let (lab, user_file) = match &args.lab {
+        Some(p) => (Lab::load(p)?, true),
+        None => (Lab::demo()?, false),
+    };
+    let bus = args.bus.resolve(Some(&lab)).context("invalid bus name")?;
+
+    if args.check {
+        let specs = specs(
+            &lab,
+            args.lab.as_deref().unwrap_or(Path::new("demo")),
+            bus.as_str(),
+        )?;
+        println!(
+            "{} is valid: bus {}, {} devices ({}), {} targets ({}), registration {}",
+            args.lab
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_else(|| "the demo lab".into()),
+            bus,
+            lab.devices.len(),
+            lab.devices
+                .iter()
+                .map(|d| format!("{} [{}]", d.id, d.config.kind().as_str()))
+                .collect::<Vec<_>>()
+                .join(", "),
+            lab.targets.len(),
+            lab.targets
+                .iter()
+                .map(|t| t.name.to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            lab.registration_path().display(),
+        );
+        for s in &specs {
+            println!("  {:<16} {}", s.key, s.program.display());
+        }
+        return Ok(());
+    }
+
+    let dir = runtime::dir(bus.as_str())
+        .with_context(|| format!("cannot create the runtime directory for bus {bus}"))?;
+    let log_dir = dir.join("logs");
+    let lab_path = match &args.lab {
+        Some(p) => std::fs::canonicalize(p).unwrap_or_else(|_| p.clone()),
+        None => {
+            // The demo runs from the runtime directory: its lab file and the
+            // registration that goes with it (kept if you re-register).
+            let path = dir.join("lab.toml");
+            std::fs::write(&path, DEMO_LAB).context("cannot write the demo lab")?;
+            let reg = dir.join("registration.toml");
+            if !reg.exists() {
+                std::fs::write(&reg, DEMO_REGISTRATION)
+                    .context("cannot write the demo registration")?;
+            }
+            path
+        }
+    };
+    let lab = Lab::load(&lab_path)?;
+
+    let shutdown = Shutdown::install().context("cannot install the signal handler")?;
+    let mut running = Running {
+        procs: specs(&lab, &lab_path, bus.as_str())?
+            .into_iter()
+            .map(|s| Proc::new(s, &log_dir))
+            .collect(),
+        lab,
+        lab_path: lab_path.clone(),
+        bus: bus.to_string(),
+        log_dir,
+        messages: VecDeque::new(),
+    };
+    for p in &mut running.procs {
+        p.start()
+            .with_context(|| format!("cannot start {}", p.spec.program.display()))?;
+    }
+    let ui = !args.no_ui && std::io::stdout().is_terminal();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (windows, reader) =
+        spawn_stream_reader(running.bus.clone(), Duration::from_secs(2), stop.clone());
+    let monitor = Bus::open_as(bus.as_str(), "launcher").ok();
+    let mut status_reader = None;
+    let mut status = None;
+
+    let started = Instant::now();
+    let mut next_draw = Instant::now();
+    let mut next_lab_check = Instant::now() + Duration::from_millis(500);
+    let mut lab_stamp = file_stamp(&lab_path);
+    let mut next_sweep = Instant::now() + Duration::from_secs(1);
+    if !ui {
+        println!(
+            "trackbus up: lab {} on bus {}; logs in {}",
+            running.lab_path.display(),
+            running.bus,
+            running.log_dir.display()
+        );
+    }
+    while !shutdown.requested() && args.run_for.is_none_or(|d| started.elapsed() < d) {
+        let policy = running.lab.restart.clone();
+        for p in &mut running.procs {
+            if let Some(msg) = p.poll(&policy, false) {
+                if !ui {
+                    println!("trackbus up: {msg}");
+                }
+                running.messages.push_back(msg);
+            }
+        }
+        while running.messages.len() > 6 {
+            running.messages.pop_front();
+        }
+
+        if user_file && Instant::now() >= next_lab_check {
+            next_lab_check = Instant::now() + Duration::from_millis(500);
+            let stamp = file_stamp(&running.lab_path);
+            if stamp != lab_stamp {
+                lab_stamp = stamp;
+                let msg = apply_lab_change(&mut running);
+                if !ui {
+                    println!("trackbus up: {msg}");
+                }
+                running.messages.push_back(msg);
+            }
+        }
+
+        if Instant::now() >= next_sweep {
+            next_sweep = Instant::now() + Duration::from_secs(1);
+            if let Some(m) = &monitor {
+                // Clean what crashed processes left behind, even while the
+                // fusion service itself is down.
+                m.node().try_cleanup_dead_nodes();
+                if status_reader.is_none() {
+                    status_reader = m.status().ok();
+                }
+            }
+        }
+        if let Some(r) = status_reader.as_mut()
+            && let Some(s) = r.try_latest()
+        {
+            status = Some(s);
+        }
+
+        if Instant::now() >= next_draw {
+            let rows = proc_rows(&running.procs);
+            let snapshot = windows.lock().ok().map(|w| w.clone());
+            let body = render_status(status.as_deref(), &rows, snapshot.as_ref());
+            if ui {
+                next_draw = Instant::now() + Duration::from_millis(500);
+                let mut screen = String::from("\x1b[H\x1b[2J");
+                screen.push_str(&format!(
+                    "trackbus up — lab {} on bus {}   up {}s   (Ctrl-C stops everything)\n\n",
+                    running.lab.lab.name.as_deref().unwrap_or("?"),
+                    running.bus,
+                    started.elapsed().as_secs()
+                ));
+                screen.push_str(&body);
+                let procs = render_procs(&rows);
+                if !procs.is_empty() {
+                    screen.push_str("\nprocesses:\n");
+                    screen.push_str(&procs);
+                }
+                if !running.messages.is_empty() {
+                    screen.push_str("\nevents:\n");
+                    for m in &running.messages {
+                        screen.push_str(&format!("  {m}\n"));
+                    }
+                }
+                screen.push_str(&format!("\nlogs: {}\n", running.log_dir.display()));
+                print!("{screen}");
+            } else {
+                next_draw = Instant::now() + Duration::from_secs(5);
+                println!("{body}");
+            }
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    stop.store(true, Ordering::Relaxed);
+    println!("trackbus up: stopping");
+    let timeout = Duration::from_millis(running.lab.restart.stop_timeout_ms);
+    // Drivers first, then the fusion service, so readers see stale targets
+    // rather than a vanished bus.
+    for p in running.procs.iter_mut().rev() {
+        p.terminate();
+    }
+    for p in running.procs.iter_mut().rev() {
+        p.stop(timeout);
+    }
+    let _ = reader.join();
+    drop(status_reader);
+    if let Some(m) = &monitor {
+        m.node().try_cleanup_dead_nodes();
+    }
+    println!("trackbus up: stopped");
+    Ok(())
+}
+
+fn proc_rows(procs: &[Proc]) -> Vec<ProcRow> {
+    procs
+        .iter()
+        .map(|p| ProcRow {
+            key: p.spec.key.clone(),
+            kind: p.spec.kind.clone(),
+            state: match &p.state {
+                ProcState::Running(_) => "running".into(),
+                ProcState::Backoff { until } => format!(
+                    "restarting in {} ms",
+                    until.saturating_duration_since(Instant::now()).as_millis()
+                ),
+                ProcState::Exited(how) => format!("exited ({how})"),
+                ProcState::GaveUp(_) => "gave up".into(),
+                ProcState::Stopped => "stopped".into(),
+            },
+            pid: p.pid(),
+            restarts: p.restarts_total,
+            problem: p
+                .tail
+                .lock()
+                .ok()
+                .and_then(|t| t.last_problem.clone())
+                .map(|(l, m)| format!("{l} {m}")),
+        })
+        .collect()
+}
+
+/// Reloads the lab file and restarts only what changed.
+fn apply_lab_change(r: &mut Running) -> String {
+    let new = match Lab::load(&r.lab_path) {
+        Ok(l) => l,
+        Err(e) => {
+            let mut msg = format!("{e}");
+            let mut src = std::error::Error::source(&e);
+            while let Some(s) = src {
+                msg.push_str(&format!(": {s}"));
+                src = s.source();
+            }
+            return format!(
+                "lab file changed but is refused, nothing restarted: {}",
+                msg.replace('\n', " ")
+            );
+        }
+    };
+    if new.lab.bus.as_deref().is_some_and(|b| b != r.bus) {
+        return "lab file changed its bus; restart `trackbus up` to move to another bus (nothing restarted)".into();
+    }
+    let specs = match specs(&new, &r.lab_path, &r.bus) {
+        Ok(s) => s,
+        Err(e) => return format!("lab file changed but cannot be run, nothing restarted: {e:#}"),
+    };
+    let timeout = Duration::from_millis(new.restart.stop_timeout_ms);
+    let mut changed = Vec::new();
+    // Stop what went away or changed.
+    let mut kept = Vec::new();
+    for mut p in std::mem::take(&mut r.procs) {
+        match specs.iter().find(|s| s.key == p.spec.key) {
+            Some(s) if *s == p.spec => kept.push(p),
+            Some(_) => {
+                p.stop(timeout);
+                changed.push(format!("restarted {}", p.spec.key));
+            }
+            None => {
+                p.stop(timeout);
+                changed.push(format!("stopped {}", p.spec.key));
+            }
+        }
+    }
+    // Start what is new or changed, in lab order.
+    let mut procs = Vec::new();
+    for s in specs {
+        if let Some(i) = kept.iter().position(|p| p.spec.key == s.key) {
+            procs.push(kept.remove(i));
+            continue;
+        }
+        if !changed.iter().any(|c| c.ends_with(&s.key)) {
+            changed.push(format!("started {}", s.key));
+        }
+        let mut p = Proc::new(s, &r.log_dir);
+        if let Err(e) = p.start() {
+            changed.push(format!("cannot start {}: {e}", p.spec.key));
+        }
+        procs.push(p);
+    }
+    r.procs = procs;
+    r.lab = new;
+    if changed.is_empty() {
+        "lab file changed; nothing to restart".into()
+    } else {
+        format!("lab file changed: {}", changed.join(", "))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fusion_fingerprint_ignores_device_options_but_not_targets() {
+        let a = Lab::parse(DEMO_LAB, None).unwrap();
+        let b = Lab::parse(&DEMO_LAB.replace("rate_hz = 240", "rate_hz = 120"), None).unwrap();
+        assert_eq!(fusion_fingerprint(&a), fusion_fingerprint(&b));
+        assert_ne!(
+            fingerprint(&a.devices[0].config),
+            fingerprint(&b.devices[0].config)
+        );
+        let c = Lab::parse(&DEMO_LAB.replace("glasses = true", "glasses = false"), None).unwrap();
+        assert_ne!(fusion_fingerprint(&a), fusion_fingerprint(&c));
+    }
+}

@@ -1,0 +1,55 @@
+//! `trackbus`: run a lab, look at the bus, measure its latency.
+
+mod command;
+mod monitor;
+mod runtime;
+mod screen;
+mod stats;
+mod supervisor;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use trackbus_support::{LogFormat, logging};
+
+/// trackbus: a zero-copy shared-memory bus for 6-DOF tracking.
+///
+/// Device drivers publish raw samples into shared memory, the fusion service
+/// turns them into poses in display coordinates, renderers read the latest
+/// pose without a system call. Every process of a lab joins one bus
+/// (--bus or TRACKBUS_BUS, default "trackbus").
+#[derive(Debug, Parser)]
+#[command(name = "trackbus", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run a lab: the fusion service and one process per device (the demo lab without a file)
+    Up(command::up::UpArgs),
+    /// Show the bus: devices, drivers, rates, losses, targets and pose ages
+    Status(command::status::StatusArgs),
+    /// Measure per-stage latency and check it against a budget
+    Latency(command::latency::LatencyArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    // Subcommands print for humans; library warnings still go to stderr.
+    let span = logging::init("trackbus", None, LogFormat::from_env());
+    let _enter = span.enter();
+    let result = match cli.command {
+        Command::Up(a) => command::up::run(a).map(|()| ExitCode::SUCCESS),
+        Command::Status(a) => command::status::run(a).map(|()| ExitCode::SUCCESS),
+        Command::Latency(a) => command::latency::run(a),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("trackbus: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
