@@ -413,7 +413,7 @@ mod tests {
             "{msgs:?}"
         );
         let log = std::fs::read_to_string(&p.log_path).unwrap();
-        assert_eq!(log.matches("boom").count(), 3);
+        assert_eq!(log.lines().filter(|l| *l == "boom").count(), 3);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
