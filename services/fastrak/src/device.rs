@@ -482,3 +482,45 @@ mod tests {
         assert_eq!(estimate(&o, 3), Duration::from_millis(21450));
     }
 }
+
+#[cfg(test)]
+mod pty_tests {
+    use super::*;
+
+    #[test]
+    fn a_hung_up_pty_is_an_error_not_silence() {
+        let mut master: libc::c_int = -1;
+        let mut slave: libc::c_int = -1;
+        // SAFETY: openpty writes two fds; null name/termios/winsize are allowed.
+        let r = unsafe {
+            libc::openpty(
+                &mut master,
+                &mut slave,
+                std::ptr::null_mut(),
+                std::ptr::null(),
+                std::ptr::null(),
+            )
+        };
+        assert_eq!(r, 0);
+        let mut name = [0 as libc::c_char; 128];
+        // SAFETY: buffer and length match.
+        assert_eq!(
+            unsafe { libc::ttyname_r(slave, name.as_mut_ptr(), name.len()) },
+            0
+        );
+        // SAFETY: ttyname_r wrote a NUL-terminated string.
+        let path = unsafe { std::ffi::CStr::from_ptr(name.as_ptr()) }
+            .to_string_lossy()
+            .into_owned();
+        let mut port = open(Path::new(&path), 38400).unwrap();
+        let mut buf = [0u8; 64];
+        assert!(matches!(port.read(&mut buf), Ok(Read1::Nothing)));
+        // SAFETY: closing our own fds once.
+        unsafe {
+            libc::close(master);
+            libc::close(slave);
+        }
+        let r = port.read(&mut buf);
+        assert!(r.is_err(), "{r:?}");
+    }
+}
