@@ -310,18 +310,34 @@ impl<S: Service> Bus<S> {
     }
 }
 
+/// Opens the event service `name`; the fusion service creates it just after
+/// the pub-sub service of the same name, so a brief absence is waited out.
+fn open_event<S: Service>(
+    node: &Node<S>,
+    name: &iceoryx2::prelude::ServiceName,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>, ClientError> {
+    let deadline = now_nanos() + 2_000_000_000;
+    loop {
+        match node.service_builder(name).event().open() {
+            Ok(e) => return Ok(e),
+            Err(EventOpenError::DoesNotExist) if now_nanos() < deadline => {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            Err(e) => {
+                return Err(ClientError::Open {
+                    service: format!("{name} (event)"),
+                    hint: explain::event_open(e),
+                });
+            }
+        }
+    }
+}
+
 fn open_listener<S: Service>(
     node: &Node<S>,
     name: &iceoryx2::prelude::ServiceName,
 ) -> Result<Listener<S>, ClientError> {
-    let event = node
-        .service_builder(name)
-        .event()
-        .open()
-        .map_err(|e: EventOpenError| ClientError::Open {
-            service: format!("{name} (event)"),
-            hint: explain::event_open(e),
-        })?;
+    let event = open_event(node, name)?;
     event
         .listener_builder()
         .create()

@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use iceoryx2::node::{Node, NodeState, NodeView};
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -417,10 +417,14 @@ impl<S: Service> Fusion<S> {
     fn block(&mut self, now: u64) -> Result<(), FusionError> {
         let deadline = self.next_deadline();
         let timeout = deadline.saturating_sub(now).clamp(1, MAX_BLOCK);
-        self.raw_listener
+        match self
+            .raw_listener
             .timed_wait(|_| {}, Duration::from_nanos(timeout))
-            .map(|_| ())
-            .map_err(|e| FusionError::Wait(format!("{e:?}")))
+        {
+            // A signal ends the wait early; the loop then sees the stop request.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(FusionError::Wait(format!("{e:?}"))),
+        }
     }
 
     fn next_deadline(&self) -> u64 {

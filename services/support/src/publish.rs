@@ -182,6 +182,7 @@ impl<S: Service> RawPublisher<S> {
         })?;
         let service_str = name.to_string();
         let mut last_said: Option<Instant> = None;
+        let mut transient_until: Option<Instant> = None;
         let service = loop {
             match node
                 .service_builder(&name)
@@ -190,6 +191,8 @@ impl<S: Service> RawPublisher<S> {
                 .open()
             {
                 Ok(s) => break s,
+                // Not there yet: the fusion service is starting or
+                // restarting. Keep waiting, saying so every 10 s.
                 Err(PublishSubscribeOpenError::DoesNotExist)
                 | Err(PublishSubscribeOpenError::IsMarkedForDestruction) => {
                     if last_said.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
@@ -197,6 +200,19 @@ impl<S: Service> RawPublisher<S> {
                         last_said = Some(Instant::now());
                     }
                     if !shutdown.sleep(Duration::from_millis(50)) {
+                        return Err(OpenRawError::Stopped);
+                    }
+                }
+                // Caught half-way through its creation: retry for a while.
+                Err(
+                    PublishSubscribeOpenError::ServiceInCorruptedState
+                    | PublishSubscribeOpenError::HangsInCreation
+                    | PublishSubscribeOpenError::InternalFailure,
+                ) if *transient_until
+                    .get_or_insert_with(|| Instant::now() + Duration::from_secs(10))
+                    > Instant::now() =>
+                {
+                    if !shutdown.sleep(Duration::from_millis(20)) {
                         return Err(OpenRawError::Stopped);
                     }
                 }
@@ -209,15 +225,26 @@ impl<S: Service> RawPublisher<S> {
                 }
             }
         };
-        let event = node
-            .service_builder(&name)
-            .event()
-            .open()
-            .map_err(|source| OpenRawError::Event {
-                service: service_str.clone(),
-                hint: explain::event_open(source),
-                source,
-            })?;
+        // The fusion service creates the event service right after the
+        // pub-sub one: give it a moment.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let event = loop {
+            match node.service_builder(&name).event().open() {
+                Ok(e) => break e,
+                Err(EventOpenError::DoesNotExist) if Instant::now() < deadline => {
+                    if !shutdown.sleep(Duration::from_millis(10)) {
+                        return Err(OpenRawError::Stopped);
+                    }
+                }
+                Err(source) => {
+                    return Err(OpenRawError::Event {
+                        service: service_str.clone(),
+                        hint: explain::event_open(source),
+                        source,
+                    });
+                }
+            }
+        };
         let publisher = {
             let mut attempt = 0;
             loop {
