@@ -1,5 +1,19 @@
-//! Placeholder: the vrpn driver is being written (issue 4).
-fn main() -> std::process::ExitCode {
-    eprintln!("trackbus-vrpn: this driver is not built yet");
-    std::process::ExitCode::FAILURE
+//! `trackbus-vrpn`: reads one device of a VRPN tracker server and publishes
+//! its sensors' poses on the bus. See `driver.rs`.
+
+mod driver;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+fn main() -> ExitCode {
+    let args = driver::Args::parse();
+    match driver::run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("trackbus-vrpn: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }
