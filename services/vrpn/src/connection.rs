@@ -158,7 +158,7 @@ impl Link {
 }
 
 /// Counters of a client; totals since it started.
-#[derive(Debug, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct Stats {
     /// The link now.
     pub link: Link,
@@ -372,6 +372,38 @@ fn wait_readable(
 
 // ---------------------------------------------------------------- client
 
+/// Reconnect delays: `initial`, doubling after every failure up to `max`;
+/// back to `initial` after a healthy session.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    initial: u64,
+    max: u64,
+    next: u64,
+}
+
+impl Backoff {
+    /// Delays from `initial_nanos` up to `max_nanos`.
+    pub fn new(initial_nanos: u64, max_nanos: u64) -> Self {
+        Self {
+            initial: initial_nanos,
+            max: max_nanos.max(initial_nanos),
+            next: initial_nanos,
+        }
+    }
+
+    /// The delay before the next attempt; the one after doubles.
+    pub fn next_delay(&mut self) -> u64 {
+        let d = self.next;
+        self.next = d.saturating_mul(2).min(self.max);
+        d
+    }
+
+    /// Starts again from the initial delay.
+    pub fn reset(&mut self) {
+        self.next = self.initial;
+    }
+}
+
 /// A VRPN client for one device that keeps reconnecting until stopped.
 #[derive(Debug)]
 pub struct Client {
@@ -398,12 +430,13 @@ impl Client {
     pub fn run(&mut self, sink: &mut impl Sink, shutdown: &Shutdown) {
         let cfg = &self.cfg;
         let stats = &mut self.stats;
-        let mut delay = cfg.retry_initial_nanos;
+        let mut backoff = Backoff::new(cfg.retry_initial_nanos, cfg.retry_max_nanos);
         let mut ever_connected = false;
         let mut last_failure: Option<(String, u64)> = None;
         while !shutdown.requested() {
             stats.link = Link::Connecting;
             let started = now_nanos();
+            let delay;
             match Session::open(cfg, stats, sink, shutdown) {
                 Ok(mut session) => {
                     if ever_connected {
@@ -422,8 +455,9 @@ impl Client {
                         stats.errors += 1;
                     }
                     if now_nanos() - started >= HEALTHY_NANOS {
-                        delay = cfg.retry_initial_nanos;
+                        backoff.reset();
                     }
+                    delay = backoff.next_delay();
                     let msg = error_chain(&e);
                     tracing::warn!(
                         server = %cfg.address,
@@ -435,6 +469,7 @@ impl Client {
                 }
                 Err(SessionError::Stopped) => break,
                 Err(e) => {
+                    delay = backoff.next_delay();
                     stats.link = Link::Down;
                     stats.failed_attempts += 1;
                     if e.is_protocol() {
@@ -466,7 +501,6 @@ impl Client {
                     return;
                 }
             }
-            delay = (delay.saturating_mul(2)).min(cfg.retry_max_nanos);
         }
         stats.link = Link::Down;
     }
@@ -496,6 +530,10 @@ struct Core<'c> {
     clock: ClockMap,
     texts_this_second: u32,
     texts_window: u64,
+    /// Poses of the datagram being read: a datagram is published whole or
+    /// not at all.
+    staged: Vec<Pending>,
+    staging: bool,
 }
 
 struct Session<'c> {
@@ -603,6 +641,8 @@ impl<'c> Session<'c> {
             clock: ClockMap::new(),
             texts_this_second: 0,
             texts_window: now,
+            staged: Vec::new(),
+            staging: false,
         };
         // UDP mode: our inbound UDP socket, described to the server first.
         let udp = match local_ip {
@@ -777,13 +817,25 @@ impl<'c> Session<'c> {
                 continue;
             }
             core.last_rx = t_read;
+            core.staging = true;
+            let mut result = Ok(());
             for frame in codec::datagram_frames(&udp_buf[..n]) {
-                let frame = frame.map_err(|source| SessionError::Frame {
-                    channel: "UDP",
-                    source,
-                })?;
-                core.handle(&frame, Channel::Udp, t_read, stats, sink)?;
+                result = frame
+                    .map_err(|source| SessionError::Frame {
+                        channel: "UDP",
+                        source,
+                    })
+                    .and_then(|frame| core.handle(&frame, Channel::Udp, t_read, stats, sink));
+                if result.is_err() {
+                    break;
+                }
             }
+            core.staging = false;
+            if let Err(e) = result {
+                core.staged.clear();
+                return Err(e);
+            }
+            core.commit_staged(stats, sink);
         }
         self.flush_out()
     }
@@ -1093,9 +1145,26 @@ impl Core<'_> {
             t_read,
             channel,
         };
-        if let Some(p) = self.reorder.offer(t_read, t_device, channel, pending) {
+        if self.staging {
+            self.staged.push(pending);
+        } else {
+            self.offer(pending, stats, sink);
+        }
+    }
+
+    #[inline]
+    fn offer(&mut self, p: Pending, stats: &mut Stats, sink: &mut impl Sink) {
+        if let Some(p) = self.reorder.offer(p.t_read, p.t_device, p.channel, p) {
             self.release(p, stats, sink);
         }
+    }
+
+    fn commit_staged(&mut self, stats: &mut Stats, sink: &mut impl Sink) {
+        let mut staged = std::mem::take(&mut self.staged);
+        for p in staged.drain(..) {
+            self.offer(p, stats, sink);
+        }
+        self.staged = staged;
     }
 
     fn release_held(&mut self, stats: &mut Stats, sink: &mut impl Sink) {
@@ -1153,5 +1222,50 @@ impl Core<'_> {
             stamps,
             channel: p.channel,
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_up_to_the_cap_and_resets() {
+        let mut b = Backoff::new(50, 400);
+        let d: Vec<u64> = (0..6).map(|_| b.next_delay()).collect();
+        assert_eq!(d, [50, 100, 200, 400, 400, 400]);
+        b.reset();
+        assert_eq!(b.next_delay(), 50);
+    }
+
+    #[test]
+    fn sensor_selection() {
+        let mut o = VrpnOptions::new("T@h");
+        let all = ClientConfig::from_options(&o).unwrap();
+        assert!(all.wants(0) && all.wants(65535));
+        o.sensors = Some(vec![2, 5]);
+        let some = ClientConfig::from_options(&o).unwrap();
+        assert!(!some.wants(0) && some.wants(2) && some.wants(5) && !some.wants(6));
+    }
+
+    #[test]
+    fn pose_validity() {
+        let ok = Pose6 {
+            pos_m: [1.0, 2.0, 3.0],
+            wxyz: [1.0, 0.0, 0.0, 0.0],
+        };
+        assert!(valid_pose(&ok));
+        assert!(!valid_pose(&Pose6 {
+            pos_m: [f64::INFINITY, 0.0, 0.0],
+            ..ok
+        }));
+        assert!(!valid_pose(&Pose6 {
+            wxyz: [0.0; 4],
+            ..ok
+        }));
+        assert!(valid_pose(&Pose6 {
+            wxyz: [1.0005, 0.0, 0.0, 0.0],
+            ..ok
+        }));
     }
 }
