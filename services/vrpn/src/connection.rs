@@ -289,13 +289,13 @@ pub enum SessionError {
 impl SessionError {
     /// True for violations of the VRPN protocol by the server.
     pub fn is_protocol(&self) -> bool {
-        matches!(
-            self,
-            Self::Cookie(_)
-                | Self::CookieTruncated { .. }
-                | Self::Frame { .. }
-                | Self::Payload { .. }
-        )
+        match self {
+            Self::Cookie(_) | Self::Frame { .. } | Self::Payload { .. } => true,
+            // Hanging up before saying anything is not a protocol error; a
+            // cut-off cookie is.
+            Self::CookieTruncated { have } => *have > 0,
+            _ => false,
+        }
     }
 
     fn io(what: impl Into<String>) -> impl FnOnce(io::Error) -> Self {
