@@ -165,9 +165,20 @@ pub struct Quality {
     /// Largest residual of a fit, metres.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub residual_max_m: Option<f64>,
+    /// RMS distance of the samples from their mean position during the
+    /// capture window, metres (how steady the hold was).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub std_m: Option<f64>,
+    /// RMS angle of the samples from their mean rotation during the capture
+    /// window, degrees.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub std_deg: Option<f64>,
     /// RMS rotation residual of a fit, degrees.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub residual_rms_deg: Option<f64>,
+    /// Largest rotation residual of a fit, degrees.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub residual_max_deg: Option<f64>,
     /// Time offset between two streams estimated before a hand-eye solve, s.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub time_offset_s: Option<f64>,
@@ -214,6 +225,8 @@ pub struct TargetRegistration {
     pub method: Option<String>,
     /// When it was captured.
     pub captured: Option<String>,
+    /// Devices and sensors used for the capture.
+    pub devices: Vec<String>,
     /// Capture quality.
     pub quality: Quality,
 }
@@ -225,6 +238,7 @@ impl TargetRegistration {
             sensor_from_target,
             method: None,
             captured: None,
+            devices: Vec::new(),
             quality: Quality::default(),
         }
     }
@@ -292,6 +306,8 @@ struct TargetDoc {
     method: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     captured: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    devices: Vec<String>,
     #[serde(default, skip_serializing_if = "is_default")]
     quality: Quality,
 }
@@ -408,6 +424,7 @@ impl Registration {
                     sensor_from_target: o,
                     method: t.method,
                     captured: t.captured,
+                    devices: t.devices,
                     quality: t.quality,
                 },
             );
@@ -461,6 +478,7 @@ impl Registration {
                             sensor_from_target: rows_of(&t.sensor_from_target.to_homogeneous()),
                             method: t.method.clone(),
                             captured: t.captured.clone(),
+                            devices: t.devices.clone(),
                             quality: t.quality.clone(),
                         },
                     )
@@ -543,13 +561,14 @@ mod tests {
         sys.quality.samples = Some(60);
         sys.quality.motion_m = Some(0.0004);
         r.systems.insert("fastrak".into(), sys);
-        r.targets.insert(
-            "head".into(),
-            TargetRegistration::new(Isometry3::from_parts(
-                Translation3::new(0.0, -0.05, 0.02),
-                UnitQuaternion::from_euler_angles(0.0, 0.0, 1.0),
-            )),
-        );
+        let mut head = TargetRegistration::new(Isometry3::from_parts(
+            Translation3::new(0.0, -0.05, 0.02),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 1.0),
+        ));
+        head.devices = vec!["fastrak:1".into()];
+        head.quality.std_m = Some(0.0002);
+        head.quality.std_deg = Some(0.03);
+        r.targets.insert("head".into(), head);
         r.interocular_m = 0.061;
         r
     }
@@ -574,6 +593,8 @@ mod tests {
                 .zip(&b.targets)
                 .all(|((ka, ta), (kb, tb))| {
                     ka == kb
+                        && ta.devices == tb.devices
+                        && ta.quality == tb.quality
                         && (ta.sensor_from_target.to_homogeneous()
                             - tb.sensor_from_target.to_homogeneous())
                         .abs()

@@ -1,6 +1,6 @@
 //! Registration of tracking systems to the display.
 //!
-//! - [`file`]: `registration.toml`, the result of a registration: per
+//! - [`file`](mod@file): `registration.toml`, the result of a registration: per
 //!   tracking system the 4×4 `display_from_tracker` matrix `M`, per target the
 //!   mount offset `O`, the interocular distance, and how and when each was
 //!   captured. Read with validation, written atomically.

@@ -72,6 +72,8 @@ impl Capture {
             samples: Some(u32::try_from(self.samples).unwrap_or(u32::MAX)),
             motion_m: Some(self.motion_m),
             motion_deg: Some(self.motion_deg),
+            std_m: Some(self.std_m),
+            std_deg: Some(self.std_deg),
             ..Quality::default()
         }
     }

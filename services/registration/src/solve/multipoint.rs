@@ -238,6 +238,7 @@ impl PoseFit {
             residual_rms_m: Some(self.rms_m),
             residual_max_m: Some(self.max_m),
             residual_rms_deg: Some(self.rms_deg),
+            residual_max_deg: Some(self.max_deg),
             note: note(&self.warnings),
             ..Quality::default()
         }
