@@ -217,18 +217,52 @@ impl TrackerModel {
                     amp * (tremor(1, 9.6) + 0.5 * tremor(4, 10.2)),
                     amp * (tremor(2, 10.9) + 0.5 * tremor(5, 8.8)),
                 );
-                let p = c + Vector3::from(spec.hold_error_m) + jitter;
+                let (held, turn) = hold_place(spec, t_s);
+                let p = held + Vector3::from(spec.hold_error_m) + jitter;
                 let ang_amp = (0.1f64).to_radians() * spec.tremor_m / 0.0005;
                 let wobble = UnitQuaternion::from_euler_angles(
                     ang_amp * tremor(3, 9.1),
                     ang_amp * tremor(4, 10.4),
                     ang_amp * tremor(5, 11.3),
                 );
-                let r = wobble * euler_deg(spec.hold_error_deg) * base;
+                let r = wobble * turn * euler_deg(spec.hold_error_deg) * base;
                 Isometry3::from_parts(Translation3::from(p), r)
             }
         }
     }
+}
+
+/// Where a person doing `trajectory = "hold"` has the body at `t_s`, and
+/// how it is turned on the way: holds of `hold_s` at each point in turn,
+/// moves of `move_s` between them (lifted towards the viewer and turned a
+/// little on the way; with one point, away and back).
+fn hold_place(spec: &SimSensor, t_s: f64) -> (Vector3<f64>, UnitQuaternion<f64>) {
+    let points = spec.hold_points();
+    let first = Vector3::from(points[0]);
+    if spec.hold_s <= 0.0 || spec.move_s <= 0.0 {
+        return (first, UnitQuaternion::identity());
+    }
+    let cycle = spec.hold_s + spec.move_s;
+    let k = (t_s.max(0.0) / cycle).floor();
+    let u = t_s.max(0.0) - k * cycle;
+    let n = points.len();
+    let i = (k as usize) % n;
+    let from = Vector3::from(points[i]);
+    let to = Vector3::from(points[(i + 1) % n]);
+    if u < spec.hold_s {
+        return (from, UnitQuaternion::identity());
+    }
+    let s = ((u - spec.hold_s) / spec.move_s).clamp(0.0, 1.0);
+    let ease = s * s * (3.0 - 2.0 * s);
+    let bump = (std::f64::consts::PI * s).sin();
+    let away = if n == 1 {
+        Vector3::new(0.10, 0.05, 0.15)
+    } else {
+        Vector3::new(0.0, 0.03, 0.10)
+    };
+    let p = from + (to - from) * ease + away * bump;
+    let turn = UnitQuaternion::from_euler_angles(0.3 * bump, -0.4 * bump, 0.2 * bump);
+    (p, turn)
 }
 
 /// `[rx, ry, rz]` degrees applied as Rz·Ry·Rx, as in lab offsets.
@@ -339,6 +373,55 @@ mod tests {
         let max = ds.iter().cloned().fold(0.0, f64::max);
         assert!(max < 0.0015, "tremor max {max}");
         assert!(max > 0.0001, "no tremor at all");
+    }
+
+    #[test]
+    fn hold_visits_each_point_in_turn_and_moves_in_between() {
+        let mut o = options(Trajectory::Hold);
+        o.sensors[0].tremor_m = 0.0;
+        o.sensors[0].hold_points_m = vec![[0.0, 0.0, 0.3], [0.1, 0.0, 0.3], [0.0, 0.1, 0.3]];
+        o.sensors[0].hold_s = 2.0;
+        o.sensors[0].move_s = 0.5;
+        assert!(o.problems().is_empty(), "{:?}", o.problems());
+        let mut m = TrackerModel::new(&o, Path::new("."), 3).unwrap();
+        let at = |m: &mut TrackerModel, t: f64| m.truth(0, t).translation.vector;
+        for (k, want) in [
+            [0.0, 0.0, 0.3],
+            [0.1, 0.0, 0.3],
+            [0.0, 0.1, 0.3],
+            [0.0, 0.0, 0.3],
+        ]
+        .iter()
+        .enumerate()
+        {
+            // Still for the whole hold, at the point.
+            for dt in [0.0, 1.0, 1.99] {
+                let p = at(&mut m, k as f64 * 2.5 + dt);
+                assert!(
+                    (p - Vector3::from(*want)).norm() < 1e-12,
+                    "hold {k} at +{dt}: {p}"
+                );
+            }
+            // Away from both ends in the middle of the move.
+            let mid = at(&mut m, k as f64 * 2.5 + 2.25);
+            assert!(
+                (mid - Vector3::from(*want)).norm() > 0.05,
+                "move {k}: {mid}"
+            );
+        }
+        // One point: away and back.
+        let mut o = options(Trajectory::Hold);
+        o.sensors[0].tremor_m = 0.0;
+        o.sensors[0].hold_s = 1.0;
+        let mut m = TrackerModel::new(&o, Path::new("."), 3).unwrap();
+        let c = Vector3::from(o.sensors[0].center_m);
+        assert!((at(&mut m, 0.5) - c).norm() < 1e-12);
+        assert!((at(&mut m, 1.5) - c).norm() > 0.1);
+        assert!((at(&mut m, 2.5) - c).norm() < 1e-12);
+        assert!(m.truth(0, 1.5).rotation.angle() > 0.3);
+        let mut bad = o.clone();
+        bad.sensors[0].move_s = 0.0;
+        assert!(!bad.problems().is_empty());
     }
 
     #[test]

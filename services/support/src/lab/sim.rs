@@ -60,7 +60,11 @@ pub enum Trajectory {
     Csv,
     /// Held still at `center_m` by a simulated person: hand tremor of
     /// `tremor_m` at 8–12 Hz plus a constant placement error (`hold_error_m`,
-    /// `hold_error_deg`). The "pose me" scenario of registration.
+    /// `hold_error_deg`). The "pose me" scenario of registration. With
+    /// `hold_s > 0` the person holds for `hold_s`, then takes `move_s` to
+    /// move to the next of `hold_points_m` (or, with one point, away and
+    /// back), and so on, as someone doing a multi-point registration or
+    /// repeating a capture would.
     Hold,
 }
 
@@ -103,6 +107,29 @@ pub struct SimSensor {
     /// Constant misalignment for `trajectory = "hold"`, degrees.
     #[serde(default)]
     pub hold_error_deg: [f64; 3],
+    /// For `trajectory = "hold"`: the points held in turn, display
+    /// coordinates, metres; empty (the default) means `center_m` only.
+    #[serde(default)]
+    pub hold_points_m: Vec<[f64; 3]>,
+    /// For `trajectory = "hold"`: how long each hold lasts, seconds; 0 (the
+    /// default) holds the first point for ever.
+    #[serde(default)]
+    pub hold_s: f64,
+    /// For `trajectory = "hold"` with `hold_s > 0`: how long the move to the
+    /// next point (or away and back) takes, seconds.
+    #[serde(default = "default_move")]
+    pub move_s: f64,
+}
+
+impl SimSensor {
+    /// The points `trajectory = "hold"` visits: `hold_points_m`, or `center_m`.
+    pub fn hold_points(&self) -> Vec<[f64; 3]> {
+        if self.hold_points_m.is_empty() {
+            vec![self.center_m]
+        } else {
+            self.hold_points_m.clone()
+        }
+    }
 }
 
 fn default_center() -> [f64; 3] {
@@ -116,6 +143,9 @@ fn default_period() -> f64 {
 }
 fn default_tremor() -> f64 {
     0.0005
+}
+fn default_move() -> f64 {
+    1.0
 }
 
 impl Default for SimSensor {
@@ -132,6 +162,9 @@ impl Default for SimSensor {
             tremor_m: default_tremor(),
             hold_error_m: [0.0; 3],
             hold_error_deg: [0.0; 3],
+            hold_points_m: Vec::new(),
+            hold_s: 0.0,
+            move_s: default_move(),
         }
     }
 }
@@ -249,6 +282,20 @@ impl SimOptions {
             }
             if !s.mount.is_finite() {
                 out.push(format!("sensors[{i}].mount holds a non-finite number"));
+            }
+            if !(s.hold_s.is_finite() && s.hold_s >= 0.0) {
+                out.push(format!("sensors[{i}].hold_s = {} must be >= 0", s.hold_s));
+            }
+            if s.hold_s > 0.0 && !(s.move_s.is_finite() && s.move_s > 0.0) {
+                out.push(format!(
+                    "sensors[{i}].move_s = {} must be > 0 when hold_s is set",
+                    s.move_s
+                ));
+            }
+            if s.hold_points_m.iter().flatten().any(|v| !v.is_finite()) {
+                out.push(format!(
+                    "sensors[{i}].hold_points_m holds a non-finite number"
+                ));
             }
         }
         out
