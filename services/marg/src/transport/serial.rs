@@ -1,0 +1,194 @@
+//! The serial backend: 8N1, no flow control, opened exclusively.
+
+use std::io::{self, Read};
+use std::path::{Path, PathBuf};
+
+use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits};
+
+use super::{Hints, OpenError, Opener, READ_TIMEOUT, Transport, classify};
+
+/// An open serial port.
+pub struct SerialTransport {
+    inner: Box<dyn SerialPort>,
+}
+
+impl std::fmt::Debug for SerialTransport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SerialTransport")
+            .field("port", &self.inner.name())
+            .finish()
+    }
+}
+
+impl Transport for SerialTransport {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        match self.inner.read(buf) {
+            Ok(0) => Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                "the port hung up (end of file)",
+            )),
+            Ok(n) => Ok(n),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
+                ) =>
+            {
+                Ok(0)
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    fn discard_input(&mut self) {
+        let _ = self.inner.clear(serialport::ClearBuffer::Input);
+    }
+}
+
+/// Opens a serial port by path.
+#[derive(Debug, Clone)]
+pub struct SerialOpener {
+    path: PathBuf,
+    baud: u32,
+}
+
+impl SerialOpener {
+    /// An opener for `path` at `baud`.
+    pub fn new(path: &Path, baud: u32) -> Self {
+        Self {
+            path: path.to_owned(),
+            baud,
+        }
+    }
+}
+
+fn hints(path: &Path) -> Hints {
+    Hints {
+        absent: "does not exist",
+        not_found:
+            "check the cable and the `port` setting (`ls /dev/serial/by-id/` lists USB serial devices)"
+                .into(),
+        permission:
+            "add your user to the dialout group (`sudo usermod -aG dialout $USER`, then log out and in again) or check the device's permissions"
+                .into(),
+        busy: format!(
+            "another process has it open (another trackbus-marg, a serial monitor, ModemManager?); `fuser -v {}` shows which",
+            path.display()
+        ),
+    }
+}
+
+impl Opener for SerialOpener {
+    type Port = SerialTransport;
+
+    fn open(&mut self) -> Result<SerialTransport, OpenError> {
+        open(&self.path, self.baud)
+    }
+
+    fn describe(&self) -> String {
+        format!("serial port {}", self.path.display())
+    }
+}
+
+/// Opens `path` at `baud`, 8N1, no flow control, exclusively.
+pub fn open(path: &Path, baud: u32) -> Result<SerialTransport, OpenError> {
+    let device = format!("serial port {}", path.display());
+    let h = hints(path);
+    match std::fs::metadata(path) {
+        Err(e) => return Err(classify(device, e.kind(), e.to_string(), &h)),
+        Ok(m) if m.is_dir() => {
+            return Err(OpenError::WrongKind {
+                device,
+                expected: "a serial port",
+                what: "a directory".into(),
+            });
+        }
+        Ok(m) if m.is_file() => {
+            return Err(OpenError::WrongKind {
+                device,
+                expected: "a serial port",
+                what: "a regular file".into(),
+            });
+        }
+        Ok(_) => {}
+    }
+    let inner = serialport::new(path.to_string_lossy(), baud)
+        .data_bits(DataBits::Eight)
+        .parity(Parity::None)
+        .stop_bits(StopBits::One)
+        .flow_control(FlowControl::None)
+        .timeout(READ_TIMEOUT)
+        .open()
+        .map_err(|e| match e.kind {
+            // serialport's name for "already locked by someone else".
+            serialport::ErrorKind::NoDevice => OpenError::Busy {
+                device: device.clone(),
+                hint: h.busy.clone(),
+            },
+            serialport::ErrorKind::InvalidInput => OpenError::Other {
+                device: device.clone(),
+                detail: format!("refused {baud} baud 8N1: {}", e.description),
+            },
+            serialport::ErrorKind::Io(kind) => {
+                classify(device.clone(), kind, e.description.clone(), &h)
+            }
+            serialport::ErrorKind::Unknown if e.description.contains("Inappropriate ioctl") => {
+                OpenError::WrongKind {
+                    device: device.clone(),
+                    expected: "a serial port",
+                    what: "it has no terminal settings".into(),
+                }
+            }
+            serialport::ErrorKind::Unknown => OpenError::Other {
+                device: device.clone(),
+                detail: e.description.clone(),
+            },
+        })?;
+    Ok(SerialTransport { inner })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_port_says_which_and_what_to_check() {
+        let e = open(Path::new("/dev/ttyNOPE9"), 115_200).unwrap_err();
+        assert!(e.is_absent());
+        let t = e.to_string();
+        assert!(t.contains("/dev/ttyNOPE9 does not exist"), "{t}");
+        assert!(t.contains("/dev/serial/by-id"), "{t}");
+    }
+
+    #[test]
+    fn a_regular_file_is_not_a_port() {
+        let e = open(Path::new("/etc/hostname"), 9600).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("is not a serial port (a regular file)"),
+            "{e}"
+        );
+        let e = open(Path::new("/tmp"), 9600).unwrap_err();
+        assert!(e.to_string().contains("a directory"), "{e}");
+    }
+
+    #[test]
+    fn a_device_without_terminal_settings_is_not_a_port() {
+        let e = open(Path::new("/dev/null"), 9600).unwrap_err();
+        assert!(e.to_string().contains("/dev/null"), "{e}");
+    }
+
+    #[test]
+    fn the_permission_hint_names_the_dialout_group() {
+        assert!(
+            hints(Path::new("/dev/ttyS0"))
+                .permission
+                .contains("dialout")
+        );
+        assert!(
+            hints(Path::new("/dev/ttyS0"))
+                .busy
+                .contains("fuser -v /dev/ttyS0")
+        );
+    }
+}
