@@ -5,19 +5,22 @@
 //! of `shared/protocols/fastrak.md` §4.2 with the waits of the lab file,
 //! logging each step, and returns early when a stop is requested.
 
-use std::io::{self, Read, Write};
+use std::io::{self, Write};
+use std::os::fd::{AsRawFd, RawFd};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits};
+use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits, TTYPort};
 use trackbus_support::Shutdown;
 use trackbus_support::lab::fastrak::{FASTRAK_MAX_STATIONS, FastrakOptions};
 
 use crate::protocol::{self, StatusError, StatusReport, cmd, escape};
 
 /// How long one read waits for bytes before the loop looks at the clock
-/// (watchdog, summary, stop request).
-pub const READ_TIMEOUT: Duration = Duration::from_millis(20);
+/// (watchdog, summary, stop request). On Linux this is the terminal's own
+/// read timer (`VMIN = 0`, `VTIME = 1` decisecond): one `read` system call
+/// per wake-up and no `poll`, which matters at 1 kHz.
+pub const READ_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// Why a serial port cannot be opened.
 #[derive(Debug, thiserror::Error)]
@@ -76,7 +79,8 @@ pub enum OpenError {
 
 /// An open serial port.
 pub struct Port {
-    inner: Box<dyn SerialPort>,
+    inner: TTYPort,
+    fd: RawFd,
     path: PathBuf,
 }
 
@@ -111,7 +115,7 @@ pub fn open(path: &Path, baud: u32) -> Result<Port, OpenError> {
         .stop_bits(StopBits::One)
         .flow_control(FlowControl::None)
         .timeout(READ_TIMEOUT)
-        .open()
+        .open_native()
         .map_err(|e| match e.kind {
             serialport::ErrorKind::NoDevice => OpenError::Busy { port: port.clone() },
             serialport::ErrorKind::InvalidInput => OpenError::Settings {
@@ -136,7 +140,123 @@ pub fn open(path: &Path, baud: u32) -> Result<Port, OpenError> {
                 }
             }
         })?;
-    Ok(Port { inner, path: port })
+    let fd = inner.as_raw_fd();
+    set_read_timer(fd).map_err(|e| OpenError::Settings {
+        port: port.clone(),
+        baud,
+        detail: format!("cannot set the read timer: {e}"),
+    })?;
+    Ok(Port {
+        inner,
+        fd,
+        path: port,
+    })
+}
+
+/// Non-canonical reads that return as soon as one byte is there, or after
+/// [`READ_TIMEOUT`] with nothing: `VMIN = 0`, `VTIME = 1`. Uses `termios2`
+/// so the baud rate serialport set (`BOTHER`) is kept as it is.
+fn set_read_timer(fd: RawFd) -> io::Result<()> {
+    set_vmin_vtime(fd, 0, (READ_TIMEOUT.as_millis() / 100) as libc::cc_t)
+}
+
+fn set_vmin_vtime(fd: RawFd, vmin: libc::cc_t, vtime: libc::cc_t) -> io::Result<()> {
+    // SAFETY: termios2 is plain data; TCGETS2 fills it for a valid fd and
+    // TCSETS2 reads it; both fail cleanly (-1) on anything else.
+    unsafe {
+        let mut t: libc::termios2 = std::mem::zeroed();
+        if libc::ioctl(fd, libc::TCGETS2, &mut t) != 0 {
+            return Err(io::Error::last_os_error());
+        }
+        t.c_cc[libc::VMIN] = vmin;
+        t.c_cc[libc::VTIME] = vtime;
+        if libc::ioctl(fd, libc::TCSETS2, &t) != 0 {
+            return Err(io::Error::last_os_error());
+        }
+    }
+    Ok(())
+}
+
+/// The signal a [`Ticker`] interrupts blocking reads with.
+const TICK_SIGNAL: libc::c_int = libc::SIGUSR2;
+
+extern "C" fn on_tick(_: libc::c_int) {}
+
+/// Wakes the thread that made it every [`READ_TIMEOUT`] by interrupting
+/// whatever blocking system call it is in (a read returns `EINTR`). Lets
+/// the streaming loop use plain blocking reads (one system call per record,
+/// no kernel timer armed per read) and still look at its watchdog and the
+/// stop flag ten times a second. Stops when dropped.
+pub struct Ticker {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for Ticker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ticker").finish_non_exhaustive()
+    }
+}
+
+impl Ticker {
+    /// Starts ticking the calling thread.
+    pub fn start() -> io::Result<Ticker> {
+        // SAFETY: installs a handler that does nothing (async-signal-safe),
+        // without SA_RESTART so blocking calls return EINTR.
+        unsafe {
+            let mut sa: libc::sigaction = std::mem::zeroed();
+            sa.sa_sigaction = on_tick as *const () as libc::sighandler_t;
+            sa.sa_flags = 0;
+            libc::sigemptyset(&mut sa.sa_mask);
+            if libc::sigaction(TICK_SIGNAL, &sa, std::ptr::null_mut()) != 0 {
+                return Err(io::Error::last_os_error());
+            }
+        }
+        // SAFETY: pthread_self has no preconditions.
+        let target = unsafe { libc::pthread_self() };
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("fastrak-tick".into())
+            .spawn(move || {
+                while !flag.load(std::sync::atomic::Ordering::Acquire) {
+                    std::thread::sleep(READ_TIMEOUT);
+                    if flag.load(std::sync::atomic::Ordering::Acquire) {
+                        break;
+                    }
+                    // SAFETY: `target` is alive: Drop joins this thread
+                    // before the ticker's owner can go away.
+                    unsafe {
+                        libc::pthread_kill(target, TICK_SIGNAL);
+                    }
+                }
+            })?;
+        Ok(Ticker {
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for Ticker {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// True when the terminal was hung up (unplugged adapter, closed pty).
+fn hung_up(fd: RawFd) -> bool {
+    let mut p = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one valid pollfd, zero timeout.
+    let r = unsafe { libc::poll(&mut p, 1, 0) };
+    r > 0 && p.revents & (libc::POLLHUP | libc::POLLERR | libc::POLLNVAL) != 0
 }
 
 fn classify(port: PathBuf, kind: io::ErrorKind, detail: String, baud: u32) -> OpenError {
@@ -173,15 +293,39 @@ impl Port {
     /// Reads what is there, waiting up to [`READ_TIMEOUT`]. A hang-up or an
     /// unplugged adapter is an error.
     pub fn read(&mut self, buf: &mut [u8]) -> io::Result<Read1> {
-        match self.inner.read(buf) {
-            Ok(0) => Err(io::Error::new(
+        // SAFETY: `buf` is valid for writes of its length; `fd` is open for
+        // as long as `self.inner` lives.
+        let n = unsafe { libc::read(self.fd, buf.as_mut_ptr().cast(), buf.len()) };
+        if n > 0 {
+            return Ok(Read1::Bytes(n as usize));
+        }
+        if n < 0 {
+            let e = io::Error::last_os_error();
+            return match e.kind() {
+                io::ErrorKind::Interrupted | io::ErrorKind::WouldBlock => Ok(Read1::Nothing),
+                _ => Err(e),
+            };
+        }
+        // 0: the read timer ran out, or the line was hung up (which also
+        // reads as 0, at once and forever).
+        if hung_up(self.fd) {
+            Err(io::Error::new(
                 io::ErrorKind::UnexpectedEof,
-                "the port hung up (end of file)",
-            )),
-            Ok(n) => Ok(Read1::Bytes(n)),
-            Err(e) if e.kind() == io::ErrorKind::TimedOut => Ok(Read1::Nothing),
-            Err(e) if e.kind() == io::ErrorKind::Interrupted => Ok(Read1::Nothing),
-            Err(e) => Err(e),
+                "the port hung up (unplugged or closed)",
+            ))
+        } else {
+            Ok(Read1::Nothing)
+        }
+    }
+
+    /// Switches between reads that wait at most [`READ_TIMEOUT`] (the
+    /// default) and reads that block until a byte arrives (for the streaming
+    /// loop, with a [`Ticker`] running on the reading thread).
+    pub fn set_blocking_reads(&mut self, blocking: bool) -> io::Result<()> {
+        if blocking {
+            set_vmin_vtime(self.fd, 1, 0)
+        } else {
+            set_read_timer(self.fd)
         }
     }
 

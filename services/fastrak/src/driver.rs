@@ -9,7 +9,7 @@ use trackbus_schema::{Measurement, Pose6, RawSample, now_nanos};
 use trackbus_support::lab::fastrak::{FASTRAK_MAX_STATIONS, FastrakOptions};
 use trackbus_support::{RawPublisher, Shutdown, Stamps, Summary};
 
-use crate::device::{self, Port, Read1, ResetError};
+use crate::device::{self, Port, Read1, ResetError, Ticker};
 use crate::protocol::{self, Arrival, Parser, Record};
 
 /// Size of one read.
@@ -245,6 +245,27 @@ impl<'a, S: Service> Driver<'a, S> {
 
     /// Reads, parses and publishes until a stop, a stall or a port failure.
     fn stream(&mut self, port: &mut Port) -> StreamEnd {
+        // Blocking reads, woken by the ticker ten times a second: at 1 kHz
+        // this costs noticeably less than a timed read per record.
+        let ticker = match port.set_blocking_reads(true).and_then(|()| Ticker::start()) {
+            Ok(t) => Some(t),
+            Err(e) => {
+                tracing::debug!("blocking reads unavailable ({e}); using timed reads");
+                let _ = port.set_blocking_reads(false);
+                None
+            }
+        };
+        let end = self.stream_reads(port);
+        drop(ticker);
+        if let Err(e) = port.set_blocking_reads(false)
+            && !matches!(end, StreamEnd::Lost(_))
+        {
+            return StreamEnd::Lost(e);
+        }
+        end
+    }
+
+    fn stream_reads(&mut self, port: &mut Port) -> StreamEnd {
         let watchdog = Duration::from_millis(self.opts.watchdog_ms);
         let mut buf = vec![0u8; READ_BUF];
         let mut summary = Summary::new(Duration::from_secs(1));

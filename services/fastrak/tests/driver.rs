@@ -531,7 +531,8 @@ fn cpu_at_1khz() {
     let lab = dir.path().join("lab.toml");
     std::fs::write(&lab, lab_text(emu.port(), "stations = [1]")).unwrap();
     let name = bus_name("cpu");
-    let mut bus = Bus::create(&name);
+    let listener = std::env::var_os("FASTRAK_CPU_NO_LISTENER").is_none();
+    let mut bus = Bus::create_with(&name, listener);
     let driver = Driver::start(&lab, &name);
     assert!(
         bus.wait_for(LONG, |g| g.len() >= 1000),
@@ -547,7 +548,11 @@ fn cpu_at_1khz() {
     };
     // SAFETY: sysconf is always safe to call.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
-    let secs = 10.0;
+    let secs: f64 = std::env::var("FASTRAK_CPU_SECS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10.0);
+    println!("driver pid {}", driver.pid());
     let t0 = Instant::now();
     let c0 = ticks(driver.pid());
     let n0 = bus.got.len();
@@ -561,8 +566,29 @@ fn cpu_at_1khz() {
     let n = bus.got.len() - n0;
     let cpu = (c1 - c0) as f64 / hz / wall * 100.0;
     println!(
-        "fastrak driver at 1 kHz: {:.0} samples/s published, CPU {cpu:.2} % of one core over {wall:.1} s",
+        "fastrak driver at 1 kHz: {:.0} samples/s published, CPU {cpu:.2} % of one core over {wall:.1} s (listener: {listener})",
         n as f64 / wall
     );
     check_published(&bus.got, &emu.state().sent);
+    drop(driver);
+
+    // The floor: a process that only reads the same stream (cat, blocking
+    // reads, no parsing, no bus) at the same rate on the same machine.
+    let mut cat = std::process::Command::new("cat")
+        .arg(emu.port())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let t0 = Instant::now();
+    let c0 = ticks(cat.id());
+    std::thread::sleep(Duration::from_secs_f64(secs));
+    let c1 = ticks(cat.id());
+    let wall = t0.elapsed().as_secs_f64();
+    let _ = cat.kill();
+    let _ = cat.wait();
+    println!(
+        "cat reading the same 1 kHz stream: CPU {:.2} % of one core over {wall:.1} s",
+        (c1 - c0) as f64 / hz / wall * 100.0
+    );
 }

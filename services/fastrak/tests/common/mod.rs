@@ -92,12 +92,19 @@ pub struct Bus {
     pub name: BusName,
     _node: Node<ipc::Service>,
     subscriber: Subscriber<ipc::Service, RawSample, RawHeader>,
-    pub listener: Listener<ipc::Service>,
+    pub listener: Option<Listener<ipc::Service>>,
+    _event: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     pub got: Vec<Got>,
 }
 
 impl Bus {
     pub fn create(name: &str) -> Bus {
+        Self::create_with(name, true)
+    }
+
+    /// With `listener`, a listener is attached to the event service as the
+    /// fusion service's is, so every notify is a real wake-up message.
+    pub fn create_with(name: &str, listener: bool) -> Bus {
         let name = BusName::new(name).unwrap();
         let node = NodeBuilder::new()
             .config(&name.iceoryx_config())
@@ -121,12 +128,13 @@ impl Bus {
             .buffer_size(8192)
             .create()
             .unwrap();
-        let listener = event.listener_builder().create().unwrap();
+        let listener = listener.then(|| event.listener_builder().create().unwrap());
         Bus {
             name,
             _node: node,
             subscriber,
             listener,
+            _event: event,
             got: Vec::new(),
         }
     }
@@ -141,7 +149,9 @@ impl Bus {
             });
             n += 1;
         }
-        let _ = self.listener.try_wait(|_| {});
+        if let Some(l) = &self.listener {
+            let _ = l.try_wait(|_| {});
+        }
         n
     }
 
