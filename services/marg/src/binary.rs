@@ -207,7 +207,7 @@ impl BinaryParser {
             // Find the next sync pair.
             let Some(s) = find_sync(&data[at..]) else {
                 // Keep a trailing SYNC0, it may start a frame.
-                let keep = usize::from(data.last() == Some(&SYNC0));
+                let keep = usize::from(data.len() > at && data.last() == Some(&SYNC0));
                 let end = data.len() - keep;
                 self.skip(end - at);
                 return end;
@@ -390,6 +390,20 @@ mod tests {
         let got = feed_all(&mut p, &other);
         assert_eq!(got.len(), 1);
         assert_eq!(p.counters().ignored, 1);
+    }
+
+    #[test]
+    fn a_frame_ending_in_a_sync_byte_is_not_kept() {
+        // Find a frame whose CRC ends in 0xA5: the parser must not keep
+        // that byte as the start of the next frame.
+        let f = (0u16..)
+            .map(|i| encode(i, &sample(u64::from(i))))
+            .find(|f| f[MARG_FRAME - 1] == SYNC0)
+            .unwrap();
+        let mut p = BinaryParser::new();
+        assert_eq!(feed_all(&mut p, &f).len(), 1);
+        assert_eq!(feed_all(&mut p, &f).len(), 1);
+        assert_eq!(p.counters().skipped_bytes, 0);
     }
 
     #[test]

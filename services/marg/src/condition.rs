@@ -118,6 +118,8 @@ pub struct ConditionWindow {
     pub accel_suspect: u64,
     /// Samples whose mag was refused for its median norm.
     pub mag_suspect: u64,
+    /// Samples with at least one part refused.
+    pub flagged: u64,
     /// Samples with no valid part left (not published).
     pub empty: u64,
     /// Largest gyro axis magnitude seen, rad/s.
@@ -130,17 +132,6 @@ pub struct ConditionWindow {
     pub accel_median: Option<f64>,
     /// Last median mag norm, µT.
     pub mag_median: Option<f64>,
-}
-
-impl ConditionWindow {
-    /// Samples refused in part for any reason.
-    pub fn flagged(&self) -> u64 {
-        self.gyro_out_of_range
-            + self.accel_out_of_range
-            + self.mag_out_of_range
-            + self.accel_suspect
-            + self.mag_suspect
-    }
 }
 
 /// A conditioned sample.
@@ -318,6 +309,9 @@ impl Conditioner {
         {
             out.temperature_c = t;
             out.valid |= Marg::TEMPERATURE;
+        }
+        if status != 0 {
+            w.flagged += 1;
         }
         if out.valid & (Marg::GYRO | Marg::ACCEL | Marg::MAG) == 0 {
             w.empty += 1;

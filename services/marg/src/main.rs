@@ -243,6 +243,12 @@ fn drive<O: Opener>(
         Err(OpenRawError::Stopped) => return Ok(()),
         Err(e) => return Err(e).context("cannot publish on the bus"),
     };
+    tracing::info!(
+        "publishing on {}/v1/raw as device {} (period {:.3} ms)",
+        setup.bus,
+        setup.device_id,
+        period as f64 / 1e6
+    );
     let mut first = first;
     if let Some(p) = first.as_mut() {
         // Samples that queued up while the fusion service was awaited are stale.
