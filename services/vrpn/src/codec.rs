@@ -683,7 +683,7 @@ impl Rate {
     pub fn angular(&self) -> Option<[f64; 3]> {
         let [x, y, z, w] = self.quat_xyzw;
         let norm = (x * x + y * y + z * z + w * w).sqrt();
-        if !(self.dt_s > 0.0) || !norm.is_finite() || norm == 0.0 {
+        if self.dt_s.is_nan() || self.dt_s <= 0.0 || !norm.is_finite() || norm == 0.0 {
             return None;
         }
         let (x, y, z, w) = (x / norm, y / norm, z / norm, w / norm);
@@ -923,7 +923,12 @@ pub struct Timeval {
 }
 
 impl Timeval {
-    /// The wall clock now.
+    /// The wall clock now. VRPN messages carry the sender's wall-clock
+    /// time; this is only ever written on the wire, never used as a stamp.
+    #[expect(
+        clippy::disallowed_methods,
+        reason = "the VRPN wire format carries wall-clock time"
+    )]
     pub fn now() -> Self {
         let d = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)

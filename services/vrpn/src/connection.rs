@@ -33,8 +33,6 @@ const LOB_RESEND_NANOS: u64 = 1_000_000_000;
 const TICK_NANOS: u64 = 100_000_000;
 /// A session that stayed up this long resets the backoff.
 const HEALTHY_NANOS: u64 = 5_000_000_000;
-/// Most datagrams read in one go before the TCP side gets a turn.
-const UDP_BATCH: usize = 64;
 /// A repeated connect failure is logged at warn level again after this long.
 const REWARN_NANOS: u64 = 30_000_000_000;
 
@@ -298,9 +296,13 @@ impl SessionError {
         }
     }
 
-    fn io(what: impl Into<String>) -> impl FnOnce(io::Error) -> Self {
-        let what = what.into();
-        move |source| Self::Io { what, source }
+    /// The error for `what` failing; `what` becomes a `String` only if it
+    /// does (this is built on every receive-loop pass).
+    fn io<W: Into<String>>(what: W) -> impl FnOnce(io::Error) -> Self {
+        move |source| Self::Io {
+            what: what.into(),
+            source,
+        }
     }
 }
 
@@ -797,46 +799,47 @@ impl<'c> Session<'c> {
         else {
             return Ok(());
         };
-        for _ in 0..UDP_BATCH {
-            let (n, from) = match udp.recv_from(udp_buf) {
-                Ok(x) => x,
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::Interrupted | io::ErrorKind::ConnectionRefused
-                    ) =>
-                {
-                    continue;
-                }
-                Err(e) => return Err(SessionError::io("cannot read the UDP socket")(e)),
-            };
-            let t_read = now_nanos();
-            if from.ip() != *server_ip {
-                stats.foreign_datagrams += 1;
-                continue;
+        // One datagram per wake-up: poll says when there is another, and a
+        // second recv would cost a syscall that fails with EAGAIN at 1 kHz.
+        let (n, from) = match udp.recv_from(udp_buf) {
+            Ok(x) => x,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock
+                        | io::ErrorKind::Interrupted
+                        | io::ErrorKind::ConnectionRefused
+                ) =>
+            {
+                return Ok(());
             }
-            core.last_rx = t_read;
-            core.staging = true;
-            let mut result = Ok(());
-            for frame in codec::datagram_frames(&udp_buf[..n]) {
-                result = frame
-                    .map_err(|source| SessionError::Frame {
-                        channel: "UDP",
-                        source,
-                    })
-                    .and_then(|frame| core.handle(&frame, Channel::Udp, t_read, stats, sink));
-                if result.is_err() {
-                    break;
-                }
-            }
-            core.staging = false;
-            if let Err(e) = result {
-                core.staged.clear();
-                return Err(e);
-            }
-            core.commit_staged(stats, sink);
+            Err(e) => return Err(SessionError::io("cannot read the UDP socket")(e)),
+        };
+        let t_read = now_nanos();
+        if from.ip() != *server_ip {
+            stats.foreign_datagrams += 1;
+            return Ok(());
         }
+        core.last_rx = t_read;
+        core.staging = true;
+        let mut result = Ok(());
+        for frame in codec::datagram_frames(&udp_buf[..n]) {
+            result = frame
+                .map_err(|source| SessionError::Frame {
+                    channel: "UDP",
+                    source,
+                })
+                .and_then(|frame| core.handle(&frame, Channel::Udp, t_read, stats, sink));
+            if result.is_err() {
+                break;
+            }
+        }
+        core.staging = false;
+        if let Err(e) = result {
+            core.staged.clear();
+            return Err(e);
+        }
+        core.commit_staged(stats, sink);
         self.flush_out()
     }
 

@@ -324,7 +324,7 @@ mod tests {
         let mut m = ClockMap::new();
         m.observe(WALL, MONO);
         // The server's clock jumps 1 h forward.
-        let r = m.observe(WALL + 3600_000_000_000 + 1_000_000, MONO + 1_000_000);
+        let r = m.observe(WALL + 3_600_000_000_000 + 1_000_000, MONO + 1_000_000);
         assert!(r.stepped);
         assert_eq!(r.t_sample_nanos, MONO + 1_000_000);
         // And back: confirmed after a few samples, not on the first.

@@ -2,6 +2,9 @@
 //! connection modes, the handshake, poses of every sensor, ordering, pings,
 //! velocity, and every kind of misbehaviour the issue lists.
 
+// Test code: a failed call should fail the test loudly.
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use std::sync::{Arc, Mutex};

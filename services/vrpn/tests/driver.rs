@@ -1,6 +1,9 @@
 //! The `trackbus-vrpn` binary: its command line, and what it publishes on
 //! the bus when it reads the test VRPN server (tests/common).
 
+// Test code: a failed call should fail the test loudly.
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use std::io::Read;
@@ -431,6 +434,10 @@ fn bad_frame_publishes_nothing_and_the_driver_reconnects() {
 #[test]
 #[ignore = "measurement, not a test: run in release with --ignored --nocapture"]
 fn cpu_at_1khz() {
+    let floor = baseline_wakeups(Duration::from_secs(10));
+    println!(
+        "floor: a thread doing only poll(2) + recv(2) of 1 kHz UDP datagrams uses {floor:.2} % of a core here"
+    );
     for mode in [Mode::Udp, Mode::Tcp] {
         let (pct, rate, sched_pct) = measure_cpu(mode, Duration::from_secs(10));
         println!(
@@ -438,6 +445,62 @@ fn cpu_at_1khz() {
              (utime+stime over 10 s), main thread {sched_pct:.2} % (schedstat); {rate:.0} samples/s on the bus"
         );
     }
+}
+
+/// CPU of a thread that only waits for and receives 1 kHz datagrams: the
+/// floor of any blocking driver on this machine.
+fn baseline_wakeups(window: Duration) -> f64 {
+    use std::os::fd::AsRawFd;
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let to = rx.local_addr().unwrap();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let sender = std::thread::spawn(move || {
+        let tx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let start = Instant::now();
+        let mut i = 0u64;
+        while !stop2.load(std::sync::atomic::Ordering::Relaxed) {
+            let _ = tx.send_to(&[0u8; 88], to);
+            i += 1;
+            if let Some(d) =
+                (start + Duration::from_micros(1000 * i)).checked_duration_since(Instant::now())
+            {
+                std::thread::sleep(d);
+            }
+        }
+    });
+    let receiver = std::thread::spawn(move || {
+        // SAFETY: gettid has no preconditions.
+        let tid = unsafe { libc::gettid() };
+        let path = format!("/proc/self/task/{tid}/schedstat");
+        let read = || -> u64 {
+            std::fs::read_to_string(&path)
+                .unwrap()
+                .split_whitespace()
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap()
+        };
+        let mut buf = [0u8; 2048];
+        let mut fds = [libc::pollfd {
+            fd: rx.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        }];
+        let t0 = Instant::now();
+        let c0 = read();
+        while t0.elapsed() < window {
+            // SAFETY: one valid pollfd.
+            unsafe { libc::poll(fds.as_mut_ptr(), 1, 100) };
+            let _ = rx.recv_from(&mut buf);
+        }
+        100.0 * (read() - c0) as f64 / 1e9 / t0.elapsed().as_secs_f64()
+    });
+    let pct = receiver.join().unwrap();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    sender.join().unwrap();
+    pct
 }
 
 fn cpu_ticks(pid: u32) -> u64 {
@@ -461,6 +524,8 @@ fn measure_cpu(mode: Mode, window: Duration) -> (f64, f64, f64) {
     let mut driver = Driver::spawn(&bus, "cpu", &["--tracker", &tracker]);
     let pid = driver.pid();
     let total = window + Duration::from_secs(3);
+    let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let done2 = done.clone();
     let p = std::thread::spawn(move || {
         let mut c = server.accept(T);
         c.handshake();
@@ -469,7 +534,7 @@ fn measure_cpu(mode: Mode, window: Duration) -> (f64, f64, f64) {
         }
         let start = Instant::now();
         let mut i = 0u64;
-        while start.elapsed() < total {
+        while start.elapsed() < total && !done2.load(std::sync::atomic::Ordering::Relaxed) {
             let via = if c.mode == Mode::Udp {
                 Via::Udp
             } else {
@@ -487,7 +552,7 @@ fn measure_cpu(mode: Mode, window: Duration) -> (f64, f64, f64) {
             if let Some(d) = next.checked_duration_since(Instant::now()) {
                 std::thread::sleep(d);
             }
-            if i % 100 == 0 {
+            if i.is_multiple_of(100) {
                 c.pump(Duration::ZERO);
             }
         }
@@ -505,6 +570,7 @@ fn measure_cpu(mode: Mode, window: Duration) -> (f64, f64, f64) {
     raw.drain(&mut got);
     let secs = t0.elapsed().as_secs_f64();
     let (c1, s1, n1) = (cpu_ticks(pid), sched_nanos(pid), got.len());
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = driver.stop();
     p.join().unwrap();
     (

@@ -3,6 +3,8 @@
 //! the two implementations check each other — plus the raw bus service the
 //! fusion service would create, and child-process helpers.
 #![allow(dead_code)]
+// Test support: a failed socket call should fail the test loudly.
+#![allow(clippy::unwrap_used)]
 
 use std::collections::HashMap;
 use std::io::{ErrorKind, Read, Write};
@@ -46,7 +48,11 @@ pub const TYPES: [(i32, &str); 11] = [
     (T_BUTTON, "vrpn_Button Change"),
 ];
 
-/// The wall clock as a timeval.
+/// The wall clock as a timeval (what a VRPN server stamps its messages with).
+#[expect(
+    clippy::disallowed_methods,
+    reason = "VRPN messages carry the server's wall clock"
+)]
 pub fn now_tv() -> (u32, u32) {
     let d = SystemTime::now().duration_since(UNIX_EPOCH).unwrap();
     (d.as_secs() as u32, d.subsec_micros())
@@ -354,13 +360,14 @@ impl Conn {
         let _ = self.tcp.write_all(bytes);
     }
 
-    /// Sends one datagram to the client's UDP port.
+    /// Sends one datagram to the client's UDP port (errors ignored: the
+    /// client may have gone).
     pub fn send_udp(&mut self, bytes: &[u8]) {
         let s = self
             .udp_out
             .as_ref()
             .expect("the client has not described its UDP port yet");
-        s.send(bytes).expect("send UDP");
+        let _ = s.send(bytes);
     }
 
     /// A Pos_Quat frame of the tracker, numbered for `via`.
