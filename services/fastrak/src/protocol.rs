@@ -802,6 +802,88 @@ mod tests {
         }
     }
 
+    /// xorshift64*: a deterministic generator for the fuzz-style test.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+        }
+        fn below(&mut self, n: u64) -> u64 {
+            self.next() % n
+        }
+    }
+
+    #[test]
+    fn random_garbage_and_chunking_never_lose_or_invent_a_record() {
+        for seed in 1..=300u64 {
+            let mut rng = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut stream = Vec::new();
+            let mut good = Vec::new();
+            for i in 0..60u32 {
+                match rng.below(6) {
+                    // Random bytes, often with '0' and plausible headers.
+                    0 => {
+                        for _ in 0..rng.below(70) {
+                            let b = match rng.below(4) {
+                                0 => b'0',
+                                1 => b'1' + rng.below(4) as u8,
+                                2 => b' ',
+                                _ => rng.next() as u8,
+                            };
+                            stream.push(b);
+                        }
+                    }
+                    // A truncated record.
+                    1 => {
+                        let r = rec(1 + rng.below(4) as u8, 10_000 + i);
+                        stream.extend_from_slice(&r[..1 + rng.below(31) as usize]);
+                    }
+                    // A record with one byte replaced, at a framing byte or in
+                    // the quaternion's exponent: detectable.
+                    2 => {
+                        let mut r = rec(1 + rng.below(4) as u8, 20_000 + i);
+                        match [0usize, 1, 2, 18, 22, 26, 30, 31][rng.below(8) as usize] {
+                            0 => r[0] = b'1',
+                            1 => r[1] = b'9',
+                            2 => r[2] = b'#',
+                            31 => r[31] = b'x',
+                            // The top exponent bit of a quaternion component
+                            // (|v| <= 1 becomes >= 2): the norm is off.
+                            at => r[at] ^= 0x40,
+                        }
+                        stream.extend_from_slice(&r);
+                    }
+                    _ => {
+                        good.push(i);
+                        stream.extend_from_slice(&rec(1 + (i % 4) as u8, i));
+                    }
+                }
+            }
+            let mut chunks = Vec::new();
+            let mut at = 0;
+            while at < stream.len() {
+                let n = (1 + rng.below(80) as usize).min(stream.len() - at);
+                chunks.push(&stream[at..at + n]);
+                at += n;
+            }
+            let mut p = Parser::new(BAUD, Units::Inches);
+            let out = parse_all(&mut p, &chunks);
+            let got: Vec<u32> = out.iter().map(index_of).collect();
+            assert_eq!(got, good, "seed {seed}");
+            for r in &out {
+                let want = rec(r.station, index_of(r));
+                let (st, status, pos_m, wxyz) = decode(&want, 0.0254).unwrap();
+                assert_eq!(
+                    (r.station, r.status, r.pos_m, r.wxyz),
+                    (st, status, pos_m, wxyz)
+                );
+            }
+        }
+    }
+
     #[test]
     fn transit_time_follows_the_baud_rate() {
         assert_eq!(byte_nanos(38400), 260_416);

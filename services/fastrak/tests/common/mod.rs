@@ -2,6 +2,8 @@
 //! service would), the driver binary as a child process, its log.
 
 #![allow(dead_code)]
+// Test support code: a failed unwrap is a failed test.
+#![allow(clippy::unwrap_used)]
 
 pub mod emulator;
 
