@@ -1,6 +1,8 @@
 //! Bad samples and bad files are refused and counted; nothing crashes and
 //! the last good state stays.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::time::Duration;
 
 use trackbus_schema::PoseState;

@@ -1,6 +1,8 @@
 //! A bad lab file is refused with the key and its line, with a non-zero exit
 //! code, and nothing is started.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::time::Duration;
 
 use trackbus_tests::{TestBus, sim_lab};

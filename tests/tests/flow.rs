@@ -2,6 +2,8 @@
 //! fusion service to a reader, with the registration applied: every pose
 //! matches the simulator's ground truth.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::collections::HashMap;
 use std::time::Duration;
 
@@ -76,8 +78,10 @@ device = "b"
 
 /// The registration a perfect `trackbus register` would write for `lab()`.
 pub fn exact_registration() -> Registration {
-    let mut r = Registration::default();
-    r.interocular_m = 0.064;
+    let mut r = Registration {
+        interocular_m: 0.064,
+        ..Registration::default()
+    };
     for (sys, o) in [("a", &T_A), ("b", &T_B)] {
         r.systems.insert(
             sys.into(),

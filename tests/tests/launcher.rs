@@ -2,6 +2,8 @@
 //! lab file change by restarting only what changed, shows the bus to
 //! `trackbus status`, and stops everything on SIGTERM.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::time::Duration;
 
 use serde_json::Value;

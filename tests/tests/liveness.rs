@@ -1,6 +1,8 @@
 //! Drivers and the fusion service die (`kill -9`) and come back; readers
 //! carry on without reopening anything.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::time::Duration;
 
 use trackbus_schema::{DeviceState, PoseState};

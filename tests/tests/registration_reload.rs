@@ -1,6 +1,8 @@
 //! The running fusion service reloads registration.toml when it changes; a
 //! broken file is refused with a clear log line and the last good one stays.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::path::Path;
 use std::time::Duration;
 

@@ -412,8 +412,16 @@ mod tests {
             msgs.last().unwrap().contains("gave up after 2 restarts"),
             "{msgs:?}"
         );
-        let log = std::fs::read_to_string(&p.log_path).unwrap();
-        assert_eq!(log.lines().filter(|l| *l == "boom").count(), 3);
+        // The log copier thread of the last run may still be writing.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let count = || {
+            let log = std::fs::read_to_string(&p.log_path).unwrap();
+            log.lines().filter(|l| *l == "boom").count()
+        };
+        while count() < 3 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(count(), 3);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

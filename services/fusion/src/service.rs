@@ -357,15 +357,12 @@ impl<S: Service> Fusion<S> {
     /// Recomputes each target's frames from the registration in force.
     fn apply_registration(&mut self, first: bool) {
         let reg = self.registration.current();
+        let mut unregistered: Vec<&str> = Vec::new();
         for (i, t) in self.targets.iter().enumerate() {
             let dev = &self.devices.entries()[t.spec.device];
             let system = reg.systems.get(&dev.system);
-            if system.is_none() && (first || self.registration.generation > 0) {
-                tracing::warn!(
-                    target = %t.spec.name,
-                    system = %dev.system,
-                    "no registration for this tracking system: its samples are used as display coordinates"
-                );
+            if system.is_none() && !unregistered.contains(&dev.system.as_str()) {
+                unregistered.push(&dev.system);
             }
             let m = system
                 .map(|s| s.display_from_tracker)
@@ -381,6 +378,12 @@ impl<S: Service> Fusion<S> {
                 sensor_from_target: o,
                 interocular_m: reg.interocular_m,
             };
+        }
+        if !unregistered.is_empty() && (first || self.registration.generation > 0) {
+            tracing::warn!(
+                systems = %unregistered.join(", "),
+                "no registration for these tracking systems: their samples are used as display coordinates"
+            );
         }
     }
 

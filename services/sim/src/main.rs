@@ -20,7 +20,7 @@ use rand::{Rng, SeedableRng};
 use trackbus_schema::{Measurement, Pose6, RawHeader, RawSample, now_nanos};
 use trackbus_support::lab::{DriverKind, SimOptions};
 use trackbus_support::{
-    DriverArgs, RawPublisher, Shutdown, Stamps, Summary, driver_node_name, join, logging,
+    DriverArgs, Pacer, RawPublisher, Shutdown, Stamps, Summary, driver_node_name, join, logging,
 };
 
 use crate::model::TrackerModel;
@@ -86,7 +86,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
 
     let shutdown = Shutdown::install().context("cannot install the signal handler")?;
     let node = join::<ipc::Service>(&setup.bus, &driver_node_name(&setup.device_id))?;
-    let period_nanos = (1e9 / rate_hz).round() as u64;
+    let period_nanos = Pacer::new(rate_hz).period_nanos();
     let mut publisher =
         RawPublisher::open(&node, &setup.bus, setup.device_id, period_nanos, &shutdown)
             .with_context(|| format!("cannot publish on bus {}", setup.bus))?;
@@ -103,17 +103,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
 
     let latency_nanos = (options.latency_ms * 1e6) as u64;
     let start = now_nanos();
-    let mut next = start;
+    let mut pacer = Pacer::new(rate_hz);
     let mut summary = Summary::new(Duration::from_secs(1));
-    let mut late_cycles = 0u64;
     let mut faults_injected = 0u64;
     let mut sample_index = 0u64;
-    while !shutdown.requested() {
-        let now = now_nanos();
-        if now < next {
-            std::thread::sleep(Duration::from_nanos((next - now).min(50_000_000)));
-            continue;
-        }
+    while pacer.wait(&shutdown) {
         let t_read = now_nanos();
         let t_sample = t_read.saturating_sub(latency_nanos).max(start);
         let t_s = (t_sample - start) as f64 * 1e-9;
@@ -125,10 +119,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 continue;
             }
             let mut pose = Pose6::from_isometry(&m.measured);
-            if options.nan_every > 0 && sample_index % options.nan_every == 0 {
+            if options.nan_every > 0 && sample_index.is_multiple_of(options.nan_every) {
                 pose.pos_m[0] = f64::NAN;
                 faults_injected += 1;
-            } else if options.non_unit_every > 0 && sample_index % options.non_unit_every == 0 {
+            } else if options.non_unit_every > 0
+                && sample_index.is_multiple_of(options.non_unit_every)
+            {
                 pose.wxyz = pose.wxyz.map(|v| v * 2.0);
                 faults_injected += 1;
             }
@@ -147,14 +143,6 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 Err(e) => tracing::debug!("{e}"),
             }
         }
-        next += period_nanos;
-        // After a stall (the VM descheduled us), don't burst to catch up:
-        // a real tracker would simply not have sampled in between.
-        let now = now_nanos();
-        if now > next + 5 * period_nanos {
-            late_cycles += 1;
-            next = now;
-        }
         if let Some(rate) = summary.due() {
             let c = publisher.counters();
             tracing::info!(
@@ -163,7 +151,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 failed = c.failed,
                 dropouts = c.skipped,
                 faults = faults_injected,
-                late_cycles,
+                late_cycles = pacer.late,
                 "summary"
             );
         }

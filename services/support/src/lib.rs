@@ -7,11 +7,13 @@
 //! - [`cli`]: the standard options (`--bus`, `--device-id`, `--rate`, `--config`);
 //! - [`logging`]: tracing on stderr, text or JSON, iceoryx2's log routed in;
 //! - [`shutdown`]: clean stop on Ctrl-C and SIGTERM;
+//! - [`pace`]: a drift-free publish schedule and a rate limiter;
 //! - [`summary`]: the one line per second a process logs.
 
 pub mod cli;
 pub mod lab;
 pub mod logging;
+pub mod pace;
 pub mod publish;
 pub mod shutdown;
 pub mod summary;
@@ -19,6 +21,7 @@ pub mod summary;
 pub use cli::{BusArgs, DriverArgs, DriverSetup, SetupError};
 pub use lab::{DriverKind, Lab, LabError, WaitStrategy};
 pub use logging::LogFormat;
+pub use pace::{Pacer, RateLimit};
 pub use publish::{RawPublisher, Stamps, driver_node_name, join};
 pub use shutdown::Shutdown;
 pub use summary::Summary;

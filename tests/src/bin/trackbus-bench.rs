@@ -1,1 +1,1038 @@
-fn main() {}
+//! `trackbus-bench`: the trackbus benchmarks, all in one run, each figure
+//! next to a baseline measured in the same run on the same machine.
+//!
+//! For each wait strategy (busy-poll and event-driven):
+//! - (a) two raw iceoryx2 pub-sub hops between three processes, same payload;
+//! - (b) the trackbus path: driver publish → fusion service → client read;
+//! - (c) two UDP loopback hops between three processes, same payload;
+//!
+//! then (d) the cost of `LatestPose::latest()` with 1 and with 64 reader
+//! processes, and (e) the fusion service's CPU and loss with 64 simulated
+//! devices at 1 kHz. Prints a Markdown report with ratios.
+//!
+//! Every role runs in a process of its own: this binary spawns itself.
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::{NodeBuilder, SignalHandlingMode, ipc};
+use trackbus_schema::{BusName, Measurement, Name, Pose6, RawHeader, RawSample, now_nanos};
+use trackbus_support::{RawPublisher, Shutdown, Stamps};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "trackbus-bench",
+    about = "trackbus benchmarks with same-run baselines (see BENCHMARKS.md)"
+)]
+struct Args {
+    #[command(subcommand)]
+    role: Option<Role>,
+    /// Samples per latency measurement (after warm-up)
+    #[arg(long, default_value_t = 10_000)]
+    samples: u64,
+    /// Sample rate of the latency measurements, Hz
+    #[arg(long, default_value_t = 1000.0)]
+    rate: f64,
+    /// Seconds of the 64-device load test
+    #[arg(long, default_value_t = 10)]
+    load_seconds: u64,
+    /// Reader processes for the crowded latest() measurement
+    #[arg(long, default_value_t = 64)]
+    readers: usize,
+    /// Skip (e), the 64-device load test
+    #[arg(long)]
+    no_load: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Wait {
+    Spin,
+    Event,
+}
+
+#[derive(Debug, Subcommand)]
+enum Role {
+    /// (internal) raw iceoryx2 source
+    #[command(hide = true)]
+    RawSrc {
+        bus: String,
+        wait: Wait,
+        rate: f64,
+        count: u64,
+    },
+    /// (internal) raw iceoryx2 relay
+    #[command(hide = true)]
+    RawRelay { bus: String, wait: Wait, count: u64 },
+    /// (internal) raw iceoryx2 sink
+    #[command(hide = true)]
+    RawSink {
+        bus: String,
+        wait: Wait,
+        count: u64,
+        warmup: u64,
+    },
+    /// (internal) UDP source
+    #[command(hide = true)]
+    UdpSrc { to: String, rate: f64, count: u64 },
+    /// (internal) UDP relay
+    #[command(hide = true)]
+    UdpRelay {
+        bind: String,
+        to: String,
+        wait: Wait,
+        count: u64,
+    },
+    /// (internal) UDP sink
+    #[command(hide = true)]
+    UdpSink {
+        bind: String,
+        wait: Wait,
+        count: u64,
+        warmup: u64,
+    },
+    /// (internal) trackbus driver publishing through the driver-support path
+    #[command(hide = true)]
+    TbSrc {
+        bus: String,
+        devices: String,
+        rate: f64,
+        count: u64,
+    },
+    /// (internal) trackbus client reading a target as a renderer would
+    #[command(hide = true)]
+    TbSink {
+        bus: String,
+        target: String,
+        wait: Wait,
+        count: u64,
+        warmup: u64,
+    },
+    /// (internal) latest() cost measurement
+    #[command(hide = true)]
+    Latest {
+        bus: String,
+        target: String,
+        calls: u64,
+    },
+}
+
+fn main() -> Result<()> {
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    let args = Args::parse();
+    match args.role {
+        None => run_all(&args),
+        Some(Role::RawSrc {
+            bus,
+            wait,
+            rate,
+            count,
+        }) => raw_src(&bus, wait, rate, count),
+        Some(Role::RawRelay { bus, wait, count }) => raw_relay(&bus, wait, count),
+        Some(Role::RawSink {
+            bus,
+            wait,
+            count,
+            warmup,
+        }) => raw_sink(&bus, wait, count, warmup),
+        Some(Role::UdpSrc { to, rate, count }) => udp_src(&to, rate, count),
+        Some(Role::UdpRelay {
+            bind,
+            to,
+            wait,
+            count,
+        }) => udp_relay(&bind, &to, wait, count),
+        Some(Role::UdpSink {
+            bind,
+            wait,
+            count,
+            warmup,
+        }) => udp_sink(&bind, wait, count, warmup),
+        Some(Role::TbSrc {
+            bus,
+            devices,
+            rate,
+            count,
+        }) => tb_src(&bus, &devices, rate, count),
+        Some(Role::TbSink {
+            bus,
+            target,
+            wait,
+            count,
+            warmup,
+        }) => tb_sink(&bus, &target, wait, count, warmup),
+        Some(Role::Latest { bus, target, calls }) => latest_cost(&bus, &target, calls),
+    }
+}
+
+// ---------------------------------------------------------------- helpers
+
+/// Nearest-rank percentiles, ns.
+#[derive(Debug, Clone, Copy, Default)]
+struct Pct {
+    n: usize,
+    p50: u64,
+    p90: u64,
+    p99: u64,
+    max: u64,
+}
+
+fn pct(v: &mut [u64]) -> Pct {
+    if v.is_empty() {
+        return Pct::default();
+    }
+    v.sort_unstable();
+    let n = v.len();
+    let r = |q: f64| v[((q * n as f64).ceil() as usize).clamp(1, n) - 1];
+    Pct {
+        n,
+        p50: r(0.5),
+        p90: r(0.9),
+        p99: r(0.99),
+        max: v[n - 1],
+    }
+}
+
+fn emit(p: &Pct, extra: &str) {
+    println!(
+        "RESULT n={} p50={} p90={} p99={} max={} {extra}",
+        p.n, p.p50, p.p90, p.p99, p.max
+    );
+}
+
+fn parse_result(line: &str) -> Option<(Pct, String)> {
+    let rest = line.strip_prefix("RESULT ")?;
+    let mut p = Pct::default();
+    let mut extra = Vec::new();
+    for kv in rest.split_whitespace() {
+        let (k, v) = kv.split_once('=')?;
+        match k {
+            "n" => p.n = v.parse().ok()?,
+            "p50" => p.p50 = v.parse().ok()?,
+            "p90" => p.p90 = v.parse().ok()?,
+            "p99" => p.p99 = v.parse().ok()?,
+            "max" => p.max = v.parse().ok()?,
+            _ => extra.push(kv.to_owned()),
+        }
+    }
+    Some((p, extra.join(" ")))
+}
+
+fn bus_node(bus: &str) -> Result<Node<ipc::Service>> {
+    let b = BusName::new(bus)?;
+    NodeBuilder::new()
+        .config(&b.iceoryx_config())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("node: {e:?}"))
+}
+
+struct Me(PathBuf);
+
+impl Me {
+    fn spawn(&self, args: &[String]) -> Result<Child> {
+        Command::new(&self.0)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .context("spawn a bench role")
+    }
+}
+
+fn sibling(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let p = exe.parent().context("exe dir")?.join(name);
+    if !p.is_file() {
+        bail!(
+            "{} is not built; run `cargo build --release --workspace --bins`",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+fn collect_result(child: &mut Child) -> Result<(Pct, String)> {
+    let out = child.stdout.take().context("stdout")?;
+    let mut found = None;
+    for line in BufReader::new(out).lines() {
+        let line = line?;
+        if let Some(r) = parse_result(&line) {
+            found = Some(r);
+        }
+    }
+    let status = child.wait()?;
+    if !status.success() {
+        bail!("a bench role failed: {status}");
+    }
+    found.context("a bench role printed no result")
+}
+
+/// Pins process `pid` to CPU `cpu` (modulo the CPUs there are), as the
+/// baselines in shared/research did: the middle hop on one CPU, source and
+/// sink on the other, so two busy-polling processes never share a CPU.
+fn pin(pid: u32, cpu: usize) {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_setaffinity only
+    // reads it. Failure (one CPU only) leaves the process unpinned.
+    unsafe {
+        let n = libc::sysconf(libc::_SC_NPROCESSORS_ONLN).max(1) as usize;
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu % n, &mut set);
+        libc::sched_setaffinity(pid as libc::pid_t, size_of::<libc::cpu_set_t>(), &set);
+    }
+}
+
+fn stop(mut c: Child) {
+    // SAFETY: kill(2) on our own child.
+    unsafe {
+        libc::kill(c.id() as i32, libc::SIGTERM);
+    }
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline {
+        if let Ok(Some(_)) = c.try_wait() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = c.kill();
+    let _ = c.wait();
+}
+
+fn pace(start: Instant, i: u64, rate: f64) {
+    let due = start + Duration::from_secs_f64(i as f64 / rate);
+    let now = Instant::now();
+    if due > now {
+        std::thread::sleep(due - now);
+    }
+}
+
+fn sample() -> RawSample {
+    RawSample::new(
+        0,
+        Measurement::Pose(Pose6 {
+            pos_m: [0.1, 0.2, 0.3],
+            wxyz: [1.0, 0.0, 0.0, 0.0],
+        }),
+    )
+}
+
+const PAYLOAD_BYTES: usize = size_of::<RawHeader>() + size_of::<RawSample>();
+
+// ------------------------------------------------------- raw iceoryx2 hops
+
+type Pub = Publisher<ipc::Service, RawSample, RawHeader>;
+type Sub = Subscriber<ipc::Service, RawSample, RawHeader>;
+
+fn hop(
+    node: &Node<ipc::Service>,
+    bus: &str,
+    name: &str,
+) -> Result<(Pub, Sub, Notifier<ipc::Service>, Listener<ipc::Service>)> {
+    let sname = format!("{bus}/bench/{name}");
+    let sname =
+        iceoryx2::prelude::ServiceName::new(&sname).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let svc = node
+        .service_builder(&sname)
+        .publish_subscribe::<RawSample>()
+        .user_header::<RawHeader>()
+        .max_publishers(2)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(256)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let ev = node
+        .service_builder(&sname)
+        .event()
+        .open_or_create()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    Ok((
+        svc.publisher_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+        svc.subscriber_builder()
+            .buffer_size(256)
+            .create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+        ev.notifier_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+        ev.listener_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+    ))
+}
+
+fn send(p: &Pub, n: Option<&Notifier<ipc::Service>>, h: RawHeader, s: &RawSample) {
+    if let Ok(c) = p.loan_uninit() {
+        let mut c = c.write_payload(*s);
+        *c.user_header_mut() = h;
+        c.user_header_mut().t_publish_nanos = now_nanos();
+        let _ = c.send();
+        if let Some(n) = n {
+            let _ = n.notify();
+        }
+    }
+}
+
+fn raw_src(bus: &str, wait: Wait, rate: f64, count: u64) -> Result<()> {
+    let node = bus_node(bus)?;
+    let (p, _s, n, _l) = hop(&node, bus, "hop1")?;
+    // Let relay and sink connect.
+    std::thread::sleep(Duration::from_millis(500));
+    let s = sample();
+    let start = Instant::now();
+    for i in 0..count {
+        pace(start, i, rate);
+        let h = RawHeader {
+            seq: i,
+            ..RawHeader::default()
+        };
+        send(&p, (wait == Wait::Event).then_some(&n), h, &s);
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    Ok(())
+}
+
+fn raw_relay(bus: &str, wait: Wait, count: u64) -> Result<()> {
+    let node = bus_node(bus)?;
+    let (_p1, s1, _n1, l1) = hop(&node, bus, "hop1")?;
+    let (p2, _s2, n2, _l2) = hop(&node, bus, "hop2")?;
+    let mut seen = 0;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while seen < count && Instant::now() < deadline {
+        if wait == Wait::Event {
+            let _ = l1.timed_wait(|_| {}, Duration::from_millis(100));
+        }
+        while let Ok(Some(x)) = s1.receive() {
+            let h = *x.user_header();
+            let v = *x.payload();
+            drop(x);
+            // Forward with the source's stamp: the sink measures both hops.
+            if let Ok(c) = p2.loan_uninit() {
+                let mut c = c.write_payload(v);
+                *c.user_header_mut() = h;
+                let _ = c.send();
+                if wait == Wait::Event {
+                    let _ = n2.notify();
+                }
+            }
+            seen += 1;
+        }
+        if wait == Wait::Spin {
+            std::hint::spin_loop();
+        }
+    }
+    Ok(())
+}
+
+fn raw_sink(bus: &str, wait: Wait, count: u64, warmup: u64) -> Result<()> {
+    let node = bus_node(bus)?;
+    let (_p, s2, _n, l2) = hop(&node, bus, "hop2")?;
+    let mut lat = Vec::with_capacity(count as usize);
+    let mut last_seq = None;
+    let mut lost = 0u64;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut last_new = Instant::now() + Duration::from_secs(10);
+    while (lat.len() as u64) < count - warmup
+        && Instant::now() < deadline
+        && last_new.elapsed() < Duration::from_secs(2)
+    {
+        if wait == Wait::Event {
+            let _ = l2.timed_wait(|_| {}, Duration::from_millis(100));
+        }
+        while let Ok(Some(x)) = s2.receive() {
+            let t = now_nanos();
+            let h = x.user_header();
+            if let Some(l) = last_seq
+                && h.seq > l + 1
+            {
+                lost += h.seq - l - 1;
+            }
+            last_seq = Some(h.seq);
+            last_new = Instant::now();
+            if h.seq >= warmup {
+                lat.push(t.saturating_sub(h.t_publish_nanos));
+            }
+        }
+        if wait == Wait::Spin {
+            std::hint::spin_loop();
+        }
+    }
+    emit(&pct(&mut lat), &format!("lost={lost}"));
+    Ok(())
+}
+
+// --------------------------------------------------------------- UDP hops
+
+fn udp_src(to: &str, rate: f64, count: u64) -> Result<()> {
+    let sock = UdpSocket::bind("127.0.0.1:0")?;
+    sock.connect(to)?;
+    std::thread::sleep(Duration::from_millis(500));
+    let mut buf = [0u8; PAYLOAD_BYTES];
+    let start = Instant::now();
+    for i in 0..count {
+        pace(start, i, rate);
+        buf[8..16].copy_from_slice(&i.to_le_bytes());
+        buf[..8].copy_from_slice(&now_nanos().to_le_bytes());
+        let _ = sock.send(&buf);
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    Ok(())
+}
+
+fn udp_relay(bind: &str, to: &str, wait: Wait, count: u64) -> Result<()> {
+    let rx = UdpSocket::bind(bind)?;
+    let tx = UdpSocket::bind("127.0.0.1:0")?;
+    tx.connect(to)?;
+    rx.set_nonblocking(wait == Wait::Spin)?;
+    rx.set_read_timeout(Some(Duration::from_millis(100)))?;
+    let mut buf = [0u8; 2048];
+    let mut seen = 0;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while seen < count && Instant::now() < deadline {
+        match rx.recv(&mut buf) {
+            Ok(n) => {
+                let _ = tx.send(&buf[..n]);
+                seen += 1;
+            }
+            Err(_) => std::hint::spin_loop(),
+        }
+    }
+    Ok(())
+}
+
+fn udp_sink(bind: &str, wait: Wait, count: u64, warmup: u64) -> Result<()> {
+    let rx = UdpSocket::bind(bind)?;
+    rx.set_nonblocking(wait == Wait::Spin)?;
+    rx.set_read_timeout(Some(Duration::from_millis(100)))?;
+    let mut buf = [0u8; 2048];
+    let mut lat = Vec::with_capacity(count as usize);
+    let mut last = None;
+    let mut lost = 0u64;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut last_new = Instant::now() + Duration::from_secs(10);
+    while (lat.len() as u64) < count - warmup
+        && Instant::now() < deadline
+        && last_new.elapsed() < Duration::from_secs(2)
+    {
+        if let Ok(n) = rx.recv(&mut buf) {
+            let t = now_nanos();
+            if n < 16 {
+                continue;
+            }
+            let sent = u64::from_le_bytes(buf[..8].try_into()?);
+            let seq = u64::from_le_bytes(buf[8..16].try_into()?);
+            if let Some(l) = last
+                && seq > l + 1
+            {
+                lost += seq - l - 1;
+            }
+            last = Some(seq);
+            last_new = Instant::now();
+            if seq >= warmup {
+                lat.push(t.saturating_sub(sent));
+            }
+        } else if wait == Wait::Spin {
+            std::hint::spin_loop();
+        }
+    }
+    emit(&pct(&mut lat), &format!("lost={lost}"));
+    Ok(())
+}
+
+// ------------------------------------------------------------ trackbus path
+
+fn tb_src(bus: &str, devices: &str, rate: f64, count: u64) -> Result<()> {
+    let bus = BusName::new(bus)?;
+    let shutdown = Shutdown::install()?;
+    let node = trackbus_support::join::<ipc::Service>(&bus, "driver/bench")?;
+    let period = (1e9 / rate) as u64;
+    let mut pubs = Vec::new();
+    for d in devices.split(',') {
+        pubs.push(RawPublisher::open(
+            &node,
+            &bus,
+            Name::new(d)?,
+            period,
+            &shutdown,
+        )?);
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let s = sample();
+    let start = Instant::now();
+    let mut i = 0;
+    while i < count && !shutdown.requested() {
+        pace(start, i, rate);
+        for p in &mut pubs {
+            let _ = p.publish(Stamps::now(), &s);
+        }
+        i += 1;
+    }
+    let published: u64 = pubs.iter().map(|p| p.counters().published).sum();
+    println!("RESULT n={published} p50=0 p90=0 p99=0 max=0 published={published}");
+    Ok(())
+}
+
+fn tb_sink(bus: &str, target: &str, wait: Wait, count: u64, warmup: u64) -> Result<()> {
+    let client = trackbus_client::Bus::open_as(bus, "bench-sink")?;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut reader = loop {
+        match client.target(target) {
+            Ok(r) => break r,
+            Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => return Err(e.into()),
+        }
+    };
+    let mut lat = Vec::with_capacity(count as usize);
+    let mut last: Option<(u64, u64)> = None;
+    let mut lost = 0u64;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut last_new = Instant::now() + Duration::from_secs(10);
+    while (lat.len() as u64) < count - warmup
+        && Instant::now() < deadline
+        && last_new.elapsed() < Duration::from_secs(2)
+    {
+        let r = match wait {
+            Wait::Spin => reader.latest(),
+            Wait::Event => reader.wait_for_update(Duration::from_millis(100))?,
+        };
+        let Some(r) = r else { continue };
+        let src = r.header.sources[0];
+        let key = (src.session, src.seq);
+        if last == Some(key) {
+            continue;
+        }
+        if let Some((s, l)) = last
+            && s == key.0
+            && key.1 > l + 1
+        {
+            lost += key.1 - l - 1;
+        }
+        last = Some(key);
+        last_new = Instant::now();
+        if src.seq >= warmup {
+            lat.push(r.t_read_nanos.saturating_sub(r.header.t_publish_nanos));
+        }
+    }
+    emit(&pct(&mut lat), &format!("superseded={lost}"));
+    Ok(())
+}
+
+fn latest_cost(bus: &str, target: &str, calls: u64) -> Result<()> {
+    let client = trackbus_client::Bus::open_as(bus, "bench-latest")?;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut reader = loop {
+        match client.target(target) {
+            Ok(r) => break r,
+            Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => return Err(e.into()),
+        }
+    };
+    while reader.latest().is_none() {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // Start together: the parent writes a line when every reader is ready.
+    println!("READY");
+    std::io::stdout().flush()?;
+    let mut go = String::new();
+    std::io::stdin().read_line(&mut go)?;
+    let mut v = Vec::with_capacity(calls as usize);
+    let mut sink = 0.0;
+    for _ in 0..calls {
+        let t0 = now_nanos();
+        let r = reader.latest();
+        let t1 = now_nanos();
+        if let Some(r) = r {
+            sink += r.pose.pos_m[0];
+        }
+        v.push(t1 - t0);
+    }
+    // Cost of the clock pair alone, to subtract.
+    let mut clock = Vec::with_capacity(10_000);
+    for _ in 0..10_000 {
+        let t0 = now_nanos();
+        let t1 = now_nanos();
+        clock.push(t1 - t0);
+    }
+    let c = pct(&mut clock);
+    emit(
+        &pct(&mut v),
+        &format!("clock_p50={} sink={}", c.p50, (sink > 0.0) as u8),
+    );
+    Ok(())
+}
+
+// ------------------------------------------------------------ orchestration
+
+fn lab_text(devices: usize, wait: &str) -> String {
+    let mut s = format!(
+        "[lab]\nname = \"bench\"\n\n[fusion]\nwait = \"{wait}\"\nraw_queue = 1024\nspare_devices = 4\n\n[restart]\npolicy = \"never\"\n"
+    );
+    for i in 0..devices {
+        s.push_str(&format!(
+            "\n[devices.d{i}]\ndriver = \"exec\"\ncommand = \"true\"\nrate_hz = 1000\n\n[targets.t{i}]\ndevice = \"d{i}\"\n"
+        ));
+    }
+    s
+}
+
+struct Run {
+    label: String,
+    result: (Pct, String),
+}
+
+fn run_raw(me: &Me, bus: &str, wait: Wait, args: &Args) -> Result<Run> {
+    let w = format!("{wait:?}").to_lowercase();
+    let count = args.samples + 500;
+    let sink = me.spawn(&[
+        "raw-sink".into(),
+        bus.into(),
+        w.clone(),
+        count.to_string(),
+        "500".into(),
+    ])?;
+    let relay = me.spawn(&["raw-relay".into(), bus.into(), w.clone(), count.to_string()])?;
+    let src = me.spawn(&[
+        "raw-src".into(),
+        bus.into(),
+        w.clone(),
+        args.rate.to_string(),
+        count.to_string(),
+    ])?;
+    pin(sink.id(), 0);
+    pin(relay.id(), 1);
+    pin(src.id(), 0);
+    let mut sink = sink;
+    let r = collect_result(&mut sink)?;
+    stop(src);
+    stop(relay);
+    Ok(Run {
+        label: format!("(a) raw iceoryx2, 2 hops, {w}"),
+        result: r,
+    })
+}
+
+fn run_udp(me: &Me, wait: Wait, args: &Args, port: u16) -> Result<Run> {
+    let w = format!("{wait:?}").to_lowercase();
+    let count = args.samples + 500;
+    let relay_addr = format!("127.0.0.1:{port}");
+    let sink_addr = format!("127.0.0.1:{}", port + 1);
+    let mut sink = me.spawn(&[
+        "udp-sink".into(),
+        sink_addr.clone(),
+        w.clone(),
+        count.to_string(),
+        "500".into(),
+    ])?;
+    let relay = me.spawn(&[
+        "udp-relay".into(),
+        relay_addr.clone(),
+        sink_addr,
+        w.clone(),
+        count.to_string(),
+    ])?;
+    let src = me.spawn(&[
+        "udp-src".into(),
+        relay_addr,
+        args.rate.to_string(),
+        count.to_string(),
+    ])?;
+    pin(sink.id(), 0);
+    pin(relay.id(), 1);
+    pin(src.id(), 0);
+    let r = collect_result(&mut sink)?;
+    stop(src);
+    stop(relay);
+    Ok(Run {
+        label: format!("(c) UDP loopback, 2 hops, {w}"),
+        result: r,
+    })
+}
+
+fn fusion(dir: &Path, bus: &str, devices: usize, wait: &str) -> Result<Child> {
+    let lab = dir.join(format!("lab-{devices}-{wait}.toml"));
+    std::fs::write(&lab, lab_text(devices, wait))?;
+    Command::new(sibling("trackbus-fusion")?)
+        .args(["--bus", bus, "--config"])
+        .arg(&lab)
+        .env("TRACKBUS_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .context("start trackbus-fusion")
+}
+
+fn run_trackbus(me: &Me, dir: &Path, bus: &str, wait: Wait, args: &Args) -> Result<Run> {
+    let w = format!("{wait:?}").to_lowercase();
+    let f = fusion(dir, bus, 1, &w)?;
+    let count = args.samples + 500;
+    let mut sink = me.spawn(&[
+        "tb-sink".into(),
+        bus.into(),
+        "t0".into(),
+        w.clone(),
+        count.to_string(),
+        "500".into(),
+    ])?;
+    let src = me.spawn(&[
+        "tb-src".into(),
+        bus.into(),
+        "d0".into(),
+        args.rate.to_string(),
+        count.to_string(),
+    ])?;
+    pin(sink.id(), 0);
+    pin(f.id(), 1);
+    pin(src.id(), 0);
+    let r = collect_result(&mut sink)?;
+    stop(src);
+    stop(f);
+    Ok(Run {
+        label: format!("(b) trackbus driver → fusion → client, {w}"),
+        result: r,
+    })
+}
+
+fn run_latest(me: &Me, dir: &Path, bus: &str, readers: usize) -> Result<(Pct, u64)> {
+    let f = fusion(dir, bus, 1, "event")?;
+    let src = me.spawn(&[
+        "tb-src".into(),
+        bus.into(),
+        "d0".into(),
+        "1000".into(),
+        "100000000".into(),
+    ])?;
+    let calls = 200_000u64;
+    let mut kids = Vec::new();
+    for _ in 0..readers {
+        let c = Command::new(&me.0)
+            .args(["latest", bus, "t0", &calls.to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()?;
+        kids.push(c);
+    }
+    let mut outs = Vec::new();
+    for k in &mut kids {
+        let mut r = BufReader::new(k.stdout.take().context("stdout")?);
+        let mut line = String::new();
+        r.read_line(&mut line)?;
+        if line.trim() != "READY" {
+            bail!("a latest() reader did not get ready: {line:?}");
+        }
+        outs.push(r);
+    }
+    for k in &mut kids {
+        writeln!(k.stdin.as_mut().context("stdin")?, "go")?;
+    }
+    let mut p50s = Vec::new();
+    let mut p99 = 0;
+    let mut clock = Vec::new();
+    for (k, r) in kids.iter_mut().zip(outs) {
+        for line in r.lines() {
+            if let Some((p, extra)) = parse_result(&line?) {
+                p50s.push(p.p50);
+                p99 = p99.max(p.p99);
+                if let Some(c) = extra
+                    .split_whitespace()
+                    .find_map(|kv| kv.strip_prefix("clock_p50="))
+                {
+                    clock.push(c.parse::<u64>().unwrap_or(0));
+                }
+            }
+        }
+        k.wait()?;
+    }
+    stop(src);
+    stop(f);
+    let p = pct(&mut p50s);
+    let c = pct(&mut clock);
+    Ok((
+        Pct {
+            n: readers,
+            p50: p.p50,
+            p90: p.p90,
+            p99,
+            max: p.max,
+        },
+        c.p50,
+    ))
+}
+
+fn proc_cpu_ticks(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest = s.rsplit(')').next()?;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of the whole line, 12 and 13 after ')'.
+    Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
+}
+
+fn run_load(me: &Me, dir: &Path, bus: &str, args: &Args, wait: &str) -> Result<String> {
+    let devices = 64;
+    let f = fusion(dir, bus, devices, wait)?;
+    let fpid = f.id();
+    let count = args.load_seconds * 1000;
+    let mut srcs = Vec::new();
+    for g in 0..4 {
+        let ids: Vec<String> = (g * 16..(g + 1) * 16).map(|i| format!("d{i}")).collect();
+        srcs.push(me.spawn(&[
+            "tb-src".into(),
+            bus.into(),
+            ids.join(","),
+            "1000".into(),
+            count.to_string(),
+        ])?);
+    }
+    // Measure the fusion service's CPU over the steady part of the run.
+    std::thread::sleep(Duration::from_secs(2));
+    let t0 = Instant::now();
+    let c0 = proc_cpu_ticks(fpid).unwrap_or(0);
+    std::thread::sleep(Duration::from_secs(
+        args.load_seconds.saturating_sub(4).max(2),
+    ));
+    let c1 = proc_cpu_ticks(fpid).unwrap_or(0);
+    let wall = t0.elapsed().as_secs_f64();
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    let cpu = (c1 - c0) as f64 / hz / wall * 100.0;
+    let mut published = 0;
+    for mut s in srcs {
+        let (_, extra) = collect_result(&mut s)?;
+        published += extra
+            .split_whitespace()
+            .find_map(|kv| kv.strip_prefix("published="))
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0);
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    // What the fusion service saw, from its status.
+    let client = trackbus_client::Bus::open_as(bus, "bench-status")?;
+    let mut status = client.status()?;
+    let s = status.latest(Duration::from_secs(3)).context("no status")?;
+    let received: u64 = s.devices().iter().map(|d| d.received).sum();
+    let dropped: u64 = s.devices().iter().map(|d| d.dropped).sum();
+    drop(status);
+    drop(client);
+    stop(f);
+    Ok(format!(
+        "| {wait} | 64 × 1 kHz | {published} | {received} | {dropped} | {:.1} % |",
+        cpu
+    ))
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1000.0)
+}
+
+fn run_all(args: &Args) -> Result<()> {
+    let me = Me(std::env::current_exe()?);
+    let dir = std::env::temp_dir().join(format!("trackbus-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let pid = std::process::id();
+    eprintln!(
+        "trackbus-bench: {} samples at {} Hz per latency run; payload {} bytes",
+        args.samples, args.rate, PAYLOAD_BYTES
+    );
+    let mut rows = Vec::new();
+    let mut ratios = Vec::new();
+    for (k, wait) in [Wait::Spin, Wait::Event].into_iter().enumerate() {
+        eprintln!("  {wait:?}: raw iceoryx2...");
+        let a = run_raw(&me, &format!("bench-raw-{k}-{pid}"), wait, args)?;
+        eprintln!("  {wait:?}: trackbus...");
+        let b = run_trackbus(&me, &dir, &format!("bench-tb-{k}-{pid}"), wait, args)?;
+        eprintln!("  {wait:?}: UDP...");
+        let c = run_udp(
+            &me,
+            wait,
+            args,
+            39000 + (pid % 1000) as u16 * 4 + k as u16 * 2,
+        )?;
+        let (pa, pb, pc) = (a.result.0, b.result.0, c.result.0);
+        ratios.push(format!(
+            "| {} | {:.2} | {:.2} | {:.1} | {:.1} |",
+            format!("{wait:?}").to_lowercase(),
+            pb.p50 as f64 / pa.p50.max(1) as f64,
+            pb.p99 as f64 / pa.p99.max(1) as f64,
+            pc.p50 as f64 / pb.p50.max(1) as f64,
+            pc.p99 as f64 / pb.p99.max(1) as f64,
+        ));
+        for r in [a, b, c] {
+            let (p, extra) = &r.result;
+            rows.push(format!(
+                "| {} | {} | {} | {} | {} | {} | {} |",
+                r.label,
+                p.n,
+                us(p.p50),
+                us(p.p90),
+                us(p.p99),
+                us(p.max),
+                extra
+            ));
+        }
+    }
+    eprintln!("  latest() with 1 reader...");
+    let (one, clock1) = run_latest(&me, &dir, &format!("bench-l1-{pid}"), 1)?;
+    eprintln!("  latest() with {} readers...", args.readers);
+    let (many, clock64) = run_latest(&me, &dir, &format!("bench-l64-{pid}"), args.readers)?;
+    let mut load = Vec::new();
+    if !args.no_load {
+        for wait in ["event", "spin"] {
+            eprintln!("  64 devices at 1 kHz, fusion {wait}...");
+            load.push(run_load(
+                &me,
+                &dir,
+                &format!("bench-load-{wait}-{pid}"),
+                args,
+                wait,
+            )?);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+
+    println!(
+        "## One-way latency, µs ({} samples at {} Hz, {} B payload)\n",
+        args.samples, args.rate, PAYLOAD_BYTES
+    );
+    println!("| path | n | p50 | p90 | p99 | max | notes |\n|---|---|---|---|---|---|---|");
+    for r in rows {
+        println!("{r}");
+    }
+    println!("\n## Ratios (same run)\n");
+    println!(
+        "| wait | trackbus / raw iceoryx2 p50 | trackbus / raw iceoryx2 p99 | UDP / trackbus p50 | UDP / trackbus p99 |\n|---|---|---|---|---|"
+    );
+    for r in ratios {
+        println!("{r}");
+    }
+    println!(
+        "\n## latest() cost, ns per call (clock pair p50 included: {clock1} / {clock64} ns)\n"
+    );
+    println!("| readers | median of readers' p50 | worst reader's p99 |\n|---|---|---|");
+    println!("| 1 | {} | {} |", one.p50, one.p99);
+    println!("| {} | {} | {} |", many.n, many.p50, many.p99);
+    if !load.is_empty() {
+        println!(
+            "\n## 64 devices × 1 kHz into one fusion service ({} s)\n",
+            args.load_seconds
+        );
+        println!(
+            "| fusion wait | load | published | received by fusion | dropped (sequence gaps) | fusion CPU |\n|---|---|---|---|---|---|"
+        );
+        for l in load {
+            println!("{l}");
+        }
+    }
+    Ok(())
+}
