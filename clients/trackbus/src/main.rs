@@ -33,6 +33,8 @@ enum Command {
     Status(command::status::StatusArgs),
     /// Measure per-stage latency and check it against a budget
     Latency(command::latency::LatencyArgs),
+    /// Register the tracker and the glasses to the display (wizard, --capture STEP, --verify)
+    Register(Box<command::register::RegisterArgs>),
 }
 
 fn main() -> ExitCode {
@@ -44,6 +46,7 @@ fn main() -> ExitCode {
         Command::Up(a) => command::up::run(a).map(|()| ExitCode::SUCCESS),
         Command::Status(a) => command::status::run(a).map(|()| ExitCode::SUCCESS),
         Command::Latency(a) => command::latency::run(a),
+        Command::Register(a) => command::register::run(*a),
     };
     match result {
         Ok(code) => code,

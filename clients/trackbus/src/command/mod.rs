@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
 pub mod latency;
+pub mod register;
 pub mod status;
 pub mod up;
