@@ -327,7 +327,7 @@ impl<'a, S: Service> Driver<'a, S> {
         let p = self.parser.counters();
         let c = &self.counters;
         tracing::info!(
-            rate_hz = format_args!("{rate_hz:.1}"),
+            rate_hz = (rate_hz * 10.0).round() / 10.0,
             published = c.published,
             errors = p.rejected + c.publish_failed,
             resyncs = p.resyncs,

@@ -19,9 +19,13 @@ use trackbus_support::{
 ///
 /// The unit's options come from the lab file's [devices.<ID>.fastrak] table
 /// (--config); --port and --baud override it, or run the driver without a
-/// lab file. On start the driver resets the unit (about 7 s with the default
+/// lab file. On start the driver resets the unit (5 to 8 s with the default
 /// waits), then streams. Without a record for `watchdog_ms` (2 s) it reopens
 /// the port and resets again, with backoff. One summary line per second.
+///
+/// --rate does not change the unit's rate (it measures 120 times a second,
+/// shared between its active stations): it is the period announced with
+/// every sample, by default 120 Hz divided by the number of stations.
 #[derive(Debug, Parser)]
 #[command(name = "trackbus-fastrak", version)]
 struct Cli {
