@@ -305,6 +305,7 @@ impl<'a, S: Service> Driver<'a, S> {
                             &mut summary,
                         )
                     });
+                    self.publisher.wake();
                     let got = self.parser.counters().records - before;
                     if got > 0 {
                         self.phase_records += got;
@@ -400,7 +401,9 @@ fn publish<S: Service>(
     if r.status != b' ' {
         counters.flagged += 1;
     }
-    match publisher.publish(stamp.stamps(r.t_first_byte_nanos), &sample_of(r)) {
+    // One read can hold records of several stations: wake the fusion
+    // service once per read (see the caller), not once per record.
+    match publisher.publish_deferred(stamp.stamps(r.t_first_byte_nanos), &sample_of(r)) {
         Ok(_) => {
             counters.published += 1;
             summary.count();

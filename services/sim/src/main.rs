@@ -135,7 +135,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 t_device_nanos: t_sample - start,
             };
             let sample = RawSample::new(sensor as u16, Measurement::Pose(pose));
-            match publisher.publish(stamps, &sample) {
+            match publisher.publish_deferred(stamps, &sample) {
                 Ok(seq) => {
                     summary.count();
                     publish_truth(&truth, &publisher, device, seq, stamps, sensor, &m.truth);
@@ -143,6 +143,8 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 Err(e) => tracing::debug!("{e}"),
             }
         }
+        // All sensors of one tick were sampled together: one wake-up.
+        publisher.wake();
         if let Some(rate) = summary.due() {
             let c = publisher.counters();
             tracing::info!(

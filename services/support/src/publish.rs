@@ -152,6 +152,7 @@ pub struct RawPublisher<S: Service> {
     notifier: Notifier<S>,
     template: RawHeader,
     counters: PublishCounters,
+    pending_wake: bool,
 }
 
 impl<S: Service> std::fmt::Debug for RawPublisher<S> {
@@ -290,6 +291,7 @@ impl<S: Service> RawPublisher<S> {
             notifier,
             template,
             counters: PublishCounters::default(),
+            pending_wake: false,
         })
     }
 
@@ -297,14 +299,41 @@ impl<S: Service> RawPublisher<S> {
     /// `t_publish` just before it is sent, and wakes the fusion service.
     /// Returns the sequence number used.
     pub fn publish(&mut self, stamps: Stamps, sample: &RawSample) -> Result<u64, PublishError> {
+        let seq = self.publish_deferred(stamps, sample)?;
+        self.wake();
+        Ok(seq)
+    }
+
+    /// Like [`RawPublisher::publish`] but without waking the fusion service:
+    /// for several samples that arrived together (one serial read holding
+    /// records of several stations), publish each deferred, then call
+    /// [`RawPublisher::wake`] once. A wake-up costs far more than a sample.
+    pub fn publish_deferred(
+        &mut self,
+        stamps: Stamps,
+        sample: &RawSample,
+    ) -> Result<u64, PublishError> {
         let seq = self.template.seq;
         self.template.seq += 1;
         let result = self.send(seq, stamps, sample);
         match result {
-            Ok(()) => self.counters.published += 1,
+            Ok(()) => {
+                self.counters.published += 1;
+                self.pending_wake = true;
+            }
             Err(_) => self.counters.failed += 1,
         }
         result.map(|()| seq)
+    }
+
+    /// Wakes the fusion service if samples were published since the last wake.
+    pub fn wake(&mut self) {
+        if self.pending_wake {
+            self.pending_wake = false;
+            // A failed wake-up only delays the samples until the fusion
+            // service's next wake-up; they are not lost.
+            let _ = self.notifier.notify();
+        }
     }
 
     fn send(&mut self, seq: u64, stamps: Stamps, sample: &RawSample) -> Result<(), PublishError> {
@@ -324,9 +353,6 @@ impl<S: Service> RawPublisher<S> {
         chunk
             .send()
             .map_err(|e| PublishError::Send(format!("{e:?}")))?;
-        // A failed wake-up only delays the sample until the fusion service's
-        // next wake-up; it is not lost.
-        let _ = self.notifier.notify();
         Ok(())
     }
 

@@ -277,20 +277,6 @@ fn collect_result(child: &mut Child) -> Result<(Pct, String)> {
     found.context("a bench role printed no result")
 }
 
-/// Pins process `pid` to CPU `cpu` (modulo the CPUs there are), as the
-/// baselines in shared/research did: the middle hop on one CPU, source and
-/// sink on the other, so two busy-polling processes never share a CPU.
-fn pin(pid: u32, cpu: usize) {
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_setaffinity only
-    // reads it. Failure (one CPU only) leaves the process unpinned.
-    unsafe {
-        let n = libc::sysconf(libc::_SC_NPROCESSORS_ONLN).max(1) as usize;
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        libc::CPU_SET(cpu % n, &mut set);
-        libc::sched_setaffinity(pid as libc::pid_t, size_of::<libc::cpu_set_t>(), &set);
-    }
-}
-
 fn stop(mut c: Child) {
     // SAFETY: kill(2) on our own child.
     unsafe {
@@ -710,9 +696,7 @@ fn run_raw(me: &Me, bus: &str, wait: Wait, args: &Args) -> Result<Run> {
         args.rate.to_string(),
         count.to_string(),
     ])?;
-    pin(sink.id(), 0);
-    pin(relay.id(), 1);
-    pin(src.id(), 0);
+
     let mut sink = sink;
     let r = collect_result(&mut sink)?;
     stop(src);
@@ -748,9 +732,7 @@ fn run_udp(me: &Me, wait: Wait, args: &Args, port: u16) -> Result<Run> {
         args.rate.to_string(),
         count.to_string(),
     ])?;
-    pin(sink.id(), 0);
-    pin(relay.id(), 1);
-    pin(src.id(), 0);
+
     let r = collect_result(&mut sink)?;
     stop(src);
     stop(relay);
@@ -792,9 +774,7 @@ fn run_trackbus(me: &Me, dir: &Path, bus: &str, wait: Wait, args: &Args) -> Resu
         args.rate.to_string(),
         count.to_string(),
     ])?;
-    pin(sink.id(), 0);
-    pin(f.id(), 1);
-    pin(src.id(), 0);
+
     let r = collect_result(&mut sink)?;
     stop(src);
     stop(f);
