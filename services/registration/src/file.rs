@@ -339,11 +339,13 @@ pub fn similarity_from_rows(rows: &Rows) -> Result<Similarity3<f64>, TransformEr
     if deviation > ORTHONORMAL_TOLERANCE {
         return Err(TransformError::NotOrthonormal { deviation });
     }
+    // Nearest rotation to r (already orthonormal to 1e-6), polished to
+    // machine precision, starting from r itself.
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_eps(
         &r,
-        1e-12,
-        100,
-        Rotation3::identity(),
+        f64::EPSILON,
+        200,
+        Rotation3::from_matrix_unchecked(r),
     ));
     let t = Vector3::new(rows[0][3], rows[1][3], rows[2][3]);
     Ok(Similarity3::from_parts(
