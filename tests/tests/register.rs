@@ -7,6 +7,8 @@
 //! poses the fusion service publishes afterwards. A broken file never takes
 //! effect and the previous file is kept.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::ExitStatus;

@@ -6,6 +6,8 @@
 //! and checked against the simulator's truth. A second run redoes a step
 //! and quits without saving.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
 use std::fs::File;
 use std::io::{Read, Write};
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
