@@ -328,7 +328,7 @@ fn minor_version_difference_is_accepted() {
 }
 
 #[test]
-fn velocity_and_acceleration_are_decoded_and_counted() {
+fn velocity_acceleration_and_text_are_decoded_and_counted() {
     let server = Server::bind();
     let run = Running::start(fast(server.tracker(Mode::Tcp)));
     let p = peer(move || {
@@ -348,12 +348,18 @@ fn velocity_and_acceleration_are_decoded_and_counted() {
                 &rate_payload(s, [0.0; 3], quat_z(0.0), 0.01),
             );
         }
+        // A text message (always 1032 bytes) is logged, not an error.
+        let mut text = vec![0u8; 1032];
+        text[3] = 1;
+        text[8..22].copy_from_slice(b"tracker warmed");
+        c.message(S_TRACKER, T_TEXT, &text);
         c.pose(Via::Tcp, now_tv(), 0, [1.0; 3], quat_z(0.0));
         c.pump(Duration::from_millis(300));
     });
     run.wait_poses(1);
     p.join().unwrap();
     let s = run.stop();
+    assert_eq!(s.errors, 0);
     assert_eq!((s.velocity, s.acceleration), (5, 2));
     assert_eq!(s.poses, 1);
 }

@@ -214,8 +214,12 @@ fn bad_options_give_clear_errors() {
     }
 }
 
+fn temp_lab_dir(name: &str) -> std::path::PathBuf {
+    std::env::temp_dir().join(format!("trackbus-vrpn-{}-{name}", std::process::id()))
+}
+
 fn temp_lab(name: &str, text: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("trackbus-vrpn-{}-{name}", std::process::id()));
+    let dir = temp_lab_dir(name);
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("lab.toml");
     std::fs::write(&p, text).unwrap();
@@ -274,7 +278,9 @@ fn lab_file_options_and_check() {
     let (code, _, err) = run_to_end(&["--config", bad.to_str().unwrap(), "--device-id", "wand"]);
     assert_ne!(code, 0);
     assert!(err.contains("retry_max_ms = 1 is out of range"), "{err}");
-    let _ = std::fs::remove_dir_all(lab.parent().unwrap());
+    for name in ["check", "bad", "bad2"] {
+        let _ = std::fs::remove_dir_all(temp_lab_dir(name));
+    }
 }
 
 fn pose_of(s: &RawSample) -> Pose6 {
