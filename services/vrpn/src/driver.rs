@@ -252,6 +252,7 @@ impl BusSink {
             late = stats.late,
             invalid = stats.invalid,
             filtered = stats.filtered,
+            foreign = stats.foreign_datagrams,
             udp_pct = %udp_pct,
             vel_hz = %format!("{vel_hz:.1}"),
             rtt_ms = %rtt,
