@@ -61,6 +61,7 @@ impl TestBus {
     /// A fresh bus named after the test. Names are short: a bus name holds
     /// at most 32 characters.
     pub fn new(test: &str) -> Self {
+        sweep_dead_test_buses();
         let name = format!("t-{}-{}", &test[..test.len().min(18)], std::process::id());
         let dir = std::env::temp_dir().join(format!("trackbus-test-{name}"));
         let _ = std::fs::remove_dir_all(&dir);
@@ -169,6 +170,56 @@ impl TestBus {
 impl Drop for TestBus {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Removes what earlier test runs that crashed (so never reached their own
+/// check) left in shared memory: for every test bus whose run is over, the
+/// dead nodes' resources are cleaned the way iceoryx2 does it, never by
+/// deleting files by hand.
+fn sweep_dead_test_buses() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| sweep_dead_buses("t-"));
+}
+
+/// Cleans the dead nodes of every bus whose name starts with `prefix` and
+/// ends in `-<pid>` of a process that no longer runs (test and benchmark
+/// buses are named so).
+pub fn sweep_dead_buses(prefix: &str) {
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    let mut buses: Vec<String> = Vec::new();
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix("tb_") else {
+            continue;
+        };
+        let Some(bus) = rest.split('_').next() else {
+            continue;
+        };
+        if !bus.starts_with(prefix) {
+            continue;
+        }
+        let pid: Option<u32> = bus.rsplit('-').next().and_then(|p| p.parse().ok());
+        if pid.is_some_and(|p| !pid_alive(p)) && !buses.iter().any(|b| b == bus) {
+            buses.push(bus.to_owned());
+        }
+    }
+    for bus in buses {
+        sweep_bus(&bus);
+    }
+}
+
+/// Cleans what dead processes of `bus` left, as iceoryx2 does on node creation.
+pub fn sweep_bus(bus: &str) {
+    if let Ok(b) = BusName::new(bus)
+        && let Ok(node) = NodeBuilder::new()
+            .config(&b.iceoryx_config())
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+    {
+        node.try_cleanup_dead_nodes();
     }
 }
 

@@ -701,6 +701,7 @@ fn run_raw(me: &Me, bus: &str, wait: Wait, args: &Args) -> Result<Run> {
     let r = collect_result(&mut sink)?;
     stop(src);
     stop(relay);
+    trackbus_tests::sweep_bus(bus);
     Ok(Run {
         label: format!("(a) raw iceoryx2, 2 hops, {w}"),
         result: r,
@@ -778,6 +779,7 @@ fn run_trackbus(me: &Me, dir: &Path, bus: &str, wait: Wait, args: &Args) -> Resu
     let r = collect_result(&mut sink)?;
     stop(src);
     stop(f);
+    trackbus_tests::sweep_bus(bus);
     Ok(Run {
         label: format!("(b) trackbus driver → fusion → client, {w}"),
         result: r,
@@ -837,6 +839,7 @@ fn run_latest(me: &Me, dir: &Path, bus: &str, readers: usize) -> Result<(Pct, u6
     }
     stop(src);
     stop(f);
+    trackbus_tests::sweep_bus(bus);
     let p = pct(&mut p50s);
     let c = pct(&mut clock);
     Ok((
@@ -906,6 +909,7 @@ fn run_load(me: &Me, dir: &Path, bus: &str, args: &Args, wait: &str) -> Result<S
     drop(status);
     drop(client);
     stop(f);
+    trackbus_tests::sweep_bus(bus);
     Ok(format!(
         "| {wait} | 64 × 1 kHz | {published} | {received} | {dropped} | {:.1} % |",
         cpu
@@ -917,6 +921,8 @@ fn us(ns: u64) -> String {
 }
 
 fn run_all(args: &Args) -> Result<()> {
+    // What earlier, interrupted runs left behind.
+    trackbus_tests::sweep_dead_buses("bench-");
     let me = Me(std::env::current_exe()?);
     let dir = std::env::temp_dir().join(format!("trackbus-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
