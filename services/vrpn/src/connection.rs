@@ -711,11 +711,10 @@ impl<'c> Session<'c> {
             }
             self.flush_out()?;
             let stall_at = self.core.last_rx + self.core.cfg.stall_timeout_nanos;
-            if now >= stall_at {
-                return Err(SessionError::Stalled {
-                    ms: self.core.cfg.stall_timeout_nanos / MS,
-                });
-            }
+            // Past the stall deadline, look once more without waiting: data
+            // that is already here (say, after this process was suspended)
+            // is not a stall.
+            let stalled = now >= stall_at;
             if self.core.reorder.due(now) {
                 self.core.release_held(stats, sink);
             }
@@ -727,8 +726,14 @@ impl<'c> Session<'c> {
             if let Some(d) = self.core.reorder.deadline() {
                 wake = wake.min(d);
             }
-            let ready = wait_readable(&self.tcp, self.udp.as_ref(), wake.saturating_sub(now))
+            let timeout = if stalled { 0 } else { wake.saturating_sub(now) };
+            let ready = wait_readable(&self.tcp, self.udp.as_ref(), timeout)
                 .map_err(SessionError::io("poll failed"))?;
+            if stalled && !ready.tcp && !ready.udp {
+                return Err(SessionError::Stalled {
+                    ms: self.core.cfg.stall_timeout_nanos / MS,
+                });
+            }
             // TCP first: in UDP mode it carries the older reports.
             if ready.tcp {
                 self.read_tcp(stats, sink)?;
