@@ -445,3 +445,33 @@ fn redo_a_step_then_quit_without_saving_leaves_the_file_alone() {
     fusion.terminate(Duration::from_secs(5));
     bus.assert_clean();
 }
+
+#[test]
+fn without_a_fusion_service_the_wizard_says_so_and_ctrl_c_restores_the_terminal() {
+    let bus = TestBus::new("reg-pty-int");
+    let lab_path = bus.write("lab.toml", &lab());
+    {
+        let mut w = wizard(&bus, &lab_path);
+        w.wait_screen(&["space: begin"], LONG);
+        w.press(" ");
+        w.wait_screen(
+            &[
+                "Waiting for the fusion service on bus",
+                "trackbus up LAB.TOML",
+            ],
+            LONG,
+        );
+        assert_eq!(w.lflag() & libc::ECHO, 0);
+        // Ctrl-C: the terminal raises SIGINT; the wizard quits cleanly.
+        w.press("\x03");
+        let status = w.wait_exit(LONG);
+        assert!(status.success(), "{status}");
+        assert_ne!(w.lflag() & libc::ECHO, 0, "the terminal was not restored");
+        assert_ne!(w.lflag() & libc::ICANON, 0, "the terminal was not restored");
+        wait_for(Duration::from_secs(5), "the summary", || {
+            w.since_mark().contains("nothing done").then_some(())
+        });
+    }
+    assert!(!bus.dir.join("registration.toml").exists());
+    bus.assert_clean();
+}

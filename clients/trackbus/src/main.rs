@@ -33,7 +33,7 @@ enum Command {
     Status(command::status::StatusArgs),
     /// Measure per-stage latency and check it against a budget
     Latency(command::latency::LatencyArgs),
-    /// Register the tracker and the glasses to the display (wizard, --capture STEP, --verify)
+    // The help text is RegisterArgs' own (a doc comment here would replace it).
     Register(Box<command::register::RegisterArgs>),
 }
 

@@ -318,7 +318,11 @@ pub fn run(setup: &Setup, args: &RegisterArgs, step: Step) -> anyhow::Result<()>
 fn finish(setup: &Setup, args: &RegisterArgs, bus: &Bus, pending: &Pending) -> anyhow::Result<()> {
     let reg = session::build(setup, pending)?;
     for line in session::describe_changes(setup, pending) {
-        println!("to save: {line}");
+        if line.starts_with("note:") {
+            println!("{line}");
+        } else {
+            println!("to save: {line}");
+        }
     }
     if !args.yes {
         if !std::io::stdin().is_terminal() {

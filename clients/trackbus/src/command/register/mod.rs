@@ -31,7 +31,7 @@ use trackbus_support::BusArgs;
 
 use crate::stats::parse_duration;
 
-/// Register the tracker and the tracked glasses to the display, by example.
+/// Register the tracker and the glasses to the display (wizard, --capture STEP, --verify)
 ///
 /// Without --capture or --verify this is a step-by-step terminal wizard:
 /// (1) basic registration: hold a tracker sensor at a known point in front of

@@ -319,7 +319,7 @@ pub fn describe_changes(setup: &Setup, pending: &Pending) -> Vec<String> {
             &format!("multi-point ({} points)", m.residuals.len()),
             &m.m,
             format!(
-                "residuals RMS {:.1} mm, largest {:.1} mm",
+                "residuals RMS {:.2} mm, largest {:.2} mm",
                 m.quality.residual_rms_m.unwrap_or(0.0) * 1e3,
                 m.quality.residual_max_m.unwrap_or(0.0) * 1e3
             ),
@@ -337,6 +337,17 @@ pub fn describe_changes(setup: &Setup, pending: &Pending) -> Vec<String> {
     }
     if let Some(d) = pending.interocular_m {
         out.push(format!("interocular distance: {:.1} mm", d * 1e3));
+    }
+    if let Some(g) = &setup.glasses
+        && pending.glasses.is_none()
+        && pending.m_of(&g.subject.system).is_some()
+        && setup.current_o(&g.target).is_some()
+    {
+        out.push(format!(
+            "note: the offset of target {} in the file was measured through the old registration of {}; \
+             register the glasses again (step 2, or --capture glasses) so the eyes stay right",
+            g.target, g.subject.system
+        ));
     }
     out
 }

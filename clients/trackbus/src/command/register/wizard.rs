@@ -1228,16 +1228,11 @@ impl Wizard {
             }
         ));
         for line in session::describe_changes(&self.setup, &self.pending) {
-            l.push(format!("  • {line}"));
-        }
-        if let (Some(g), None) = (&self.setup.glasses, &self.pending.glasses)
-            && self.pending.basic.is_some()
-            && self.setup.current_o(&g.target).is_some()
-        {
-            l.push(format!(
-                "{YELLOW}  note: the glasses offset in the file was measured with the old registration of {}; redo step 2 to match.{RESET}",
-                g.subject.system
-            ));
+            if line.starts_with("note:") {
+                l.push(format!("{YELLOW}  {line}{RESET}"));
+            } else {
+                l.push(format!("  • {line}"));
+            }
         }
         l.push(String::new());
         l.push(format!(
