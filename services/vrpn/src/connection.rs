@@ -127,6 +127,10 @@ pub struct PoseSample {
 pub trait Sink {
     /// A pose, in order for its sensor, from a well-formed message.
     fn pose(&mut self, sample: &PoseSample);
+    /// Called after the poses of one read (one TCP read, one datagram, or
+    /// the release of the start-up window) were delivered: the place to wake
+    /// the consumer once for all of them.
+    fn flush(&mut self) {}
     /// Called at least every 100 ms, connected or not: the place for the
     /// summary line.
     fn tick(&mut self, _stats: &mut Stats) {}
@@ -449,6 +453,7 @@ impl Client {
                     stats.link = Link::Up;
                     let Err(e) = session.run(stats, sink, shutdown);
                     session.flush(stats, sink);
+                    sink.flush();
                     stats.link = Link::Down;
                     if matches!(e, SessionError::Stopped) {
                         break;
@@ -706,6 +711,11 @@ impl<'c> Session<'c> {
                 return Err(SessionError::Stopped);
             }
             let now = now_nanos();
+            if self.core.reorder.due(now) {
+                self.core.release_held(stats, sink);
+            }
+            // One wake-up of the consumer for everything the last read delivered.
+            sink.flush();
             if now >= self.core.next_ping {
                 self.core.queue_ping(now);
             }
@@ -715,9 +725,6 @@ impl<'c> Session<'c> {
             // that is already here (say, after this process was suspended)
             // is not a stall.
             let stalled = now >= stall_at;
-            if self.core.reorder.due(now) {
-                self.core.release_held(stats, sink);
-            }
             if now >= next_tick {
                 sink.tick(stats);
                 next_tick = now + TICK_NANOS;

@@ -274,7 +274,7 @@ impl Sink for BusSink {
     #[inline]
     fn pose(&mut self, s: &PoseSample) {
         let sample = RawSample::new(s.sensor, Measurement::Pose(s.pose));
-        match self.publisher.publish(s.stamps, &sample) {
+        match self.publisher.publish_deferred(s.stamps, &sample) {
             Ok(_) => self.summary.count(),
             Err(e) => {
                 if !self.warned_publish {
@@ -286,6 +286,10 @@ impl Sink for BusSink {
         if s.sensor < 64 {
             self.window_sensors |= 1 << s.sensor;
         }
+    }
+
+    fn flush(&mut self) {
+        self.publisher.wake();
     }
 
     fn tick(&mut self, stats: &mut Stats) {

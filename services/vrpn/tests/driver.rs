@@ -331,6 +331,9 @@ fn publishes_every_sensor_on_the_bus_in_udp_mode() {
     p.join().unwrap();
     assert!(status.success(), "{status:?}\n{log}");
     assert!(line.contains("\"errors\":0"), "{line}");
+    // One wake-up of the fusion service per datagram of 3 poses, at most.
+    let w = raw.wakeups.get();
+    assert!((1..=10).contains(&w), "{w} wake-ups for 10 datagrams");
     let q = quat_z(30.0);
     let session = got[0].0.session;
     for (i, (h, s)) in got.iter().enumerate() {

@@ -607,6 +607,7 @@ pub mod bus {
     use std::time::{Duration, Instant};
 
     use iceoryx2::node::Node;
+    use iceoryx2::port::listener::Listener;
     use iceoryx2::port::subscriber::Subscriber;
     use iceoryx2::prelude::*;
     use iceoryx2::service::ipc;
@@ -615,6 +616,10 @@ pub mod bus {
 
     pub struct RawBus {
         pub sub: Subscriber<ipc::Service, RawSample, RawHeader>,
+        /// Woken by the driver like the fusion service's listener.
+        pub listener: Listener<ipc::Service>,
+        /// Wake-ups received.
+        pub wakeups: std::cell::Cell<u64>,
         _event: event::PortFactory<ipc::Service>,
         _service: publish_subscribe::PortFactory<ipc::Service, RawSample, RawHeader>,
         _node: Node<ipc::Service>,
@@ -651,8 +656,11 @@ pub mod bus {
                 .buffer_size(8192)
                 .create()
                 .unwrap();
+            let listener = event.listener_builder().create().unwrap();
             Self {
                 sub,
+                listener,
+                wakeups: std::cell::Cell::new(0),
                 _event: event,
                 _service: service,
                 _node: node,
@@ -661,6 +669,8 @@ pub mod bus {
 
         /// Appends every sample received so far to `out`.
         pub fn drain(&self, out: &mut Vec<(RawHeader, RawSample)>) {
+            let n = self.listener.try_wait(|_| {}).unwrap();
+            self.wakeups.set(self.wakeups.get() + n);
             while let Some(s) = self.sub.receive().unwrap() {
                 out.push((*s.user_header(), *s.payload()));
             }
