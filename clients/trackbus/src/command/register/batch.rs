@@ -195,12 +195,7 @@ pub fn run(setup: &Setup, args: &RegisterArgs, step: Step) -> anyhow::Result<()>
         Step::Glasses => {
             let g = setup.glasses.clone().context("no glasses target")?;
             let system = &g.subject.system;
-            let m = setup.current_m(system).with_context(|| {
-                format!(
-                    "{} has no registration of tracking system {system:?}: do the basic registration first (--capture basic)",
-                    setup.path.display()
-                )
-            })?;
+            let m = setup.need_m(system, "the glasses are registered through it")?;
             println!(
                 "glasses registration of target {} (sensor {}): hold the glasses with the point between the eyes at the known point, {}, lenses parallel to the screen",
                 g.target,
@@ -237,14 +232,10 @@ pub fn run(setup: &Setup, args: &RegisterArgs, step: Step) -> anyhow::Result<()>
                 .basic
                 .clone()
                 .context("no sensor for the multi-point step")?;
-            let m0 = setup.current_m(&subject.system).with_context(|| {
-                format!(
-                    "{} has no registration of tracking system {:?}: do the basic registration first (--capture basic); \
-                     it tells which known point each capture is at",
-                    setup.path.display(),
-                    subject.system
-                )
-            })?;
+            let m0 = setup.need_m(
+                &subject.system,
+                "it tells which known point each capture is at",
+            )?;
             println!(
                 "multi-point registration of tracking system {} with sensor {}: hold it at each of {} known points in any order, axes along the screen's:",
                 subject.system,

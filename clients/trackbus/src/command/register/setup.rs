@@ -411,6 +411,22 @@ impl Setup {
             .map(|s| s.display_from_tracker.isometry)
     }
 
+    /// The current `M` of `system`, or an error saying to do the basic
+    /// step first (`why`: what it is needed for).
+    pub fn need_m(&self, system: &str, why: &str) -> anyhow::Result<Isometry3<f64>> {
+        self.current_m(system).with_context(|| match &self.current_problem {
+            Some(p) => format!(
+                "{} cannot be used ({p}); do the basic registration first (--capture basic): {why}",
+                self.path.display()
+            ),
+            None => format!(
+                "{} has no registration of tracking system {system:?}; do the basic registration \
+                 first (--capture basic): {why}",
+                self.path.display()
+            ),
+        })
+    }
+
     /// The current `O` of `target` in the file, if any.
     pub fn current_o(&self, target: &str) -> Option<Isometry3<f64>> {
         self.current
