@@ -26,14 +26,12 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
+// Each subcommand's help is its Args struct's own doc comment (a doc comment
+// on a variant would replace it).
 enum Command {
-    /// Run a lab: the fusion service and one process per device (the demo lab without a file)
     Up(command::up::UpArgs),
-    /// Show the bus: devices, drivers, rates, losses, targets and pose ages
     Status(command::status::StatusArgs),
-    /// Measure per-stage latency and check it against a budget
     Latency(command::latency::LatencyArgs),
-    // The help text is RegisterArgs' own (a doc comment here would replace it).
     Register(Box<command::register::RegisterArgs>),
 }
 

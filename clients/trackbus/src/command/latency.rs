@@ -15,10 +15,12 @@ use trackbus_support::BusArgs;
 
 use crate::stats::{Percentiles, fmt_nanos, parse_duration};
 
-/// Measure latency on a running bus: for every pose, each stage from the
-/// physical sample to this process reading it (device → driver read →
-/// publish → fusion in → fusion out → client read), and, reading the latest
-/// pose once per frame as a renderer does, how old the pose it gets is.
+/// Measure per-stage latency on a running bus and check it against a budget.
+///
+/// For every pose: each stage from the physical sample to this process
+/// reading it (device → driver read → publish → fusion in → fusion out →
+/// client read); and, reading the latest pose once per frame as a renderer
+/// does, how old the pose it gets is.
 ///
 /// With --budget, exits with code 3 when the p99 of sample → client read
 /// exceeds it, so a lab can put it in its own checks.

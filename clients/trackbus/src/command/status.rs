@@ -12,8 +12,10 @@ use trackbus_support::BusArgs;
 
 use crate::screen::{ProcRow, render_status};
 
-/// Show the bus as it is: devices with their driver pids, states, rates and
-/// losses; targets with their state and pose age.
+/// Show the bus as it is: devices, drivers, rates, losses, targets, pose ages.
+///
+/// Devices with their driver pids, states, rates and losses; targets with
+/// their state and pose age.
 ///
 /// Reads the status snapshot the fusion service publishes; when there is
 /// none, lists the processes that are on the bus.
