@@ -8,13 +8,14 @@ pub mod serial;
 use std::io;
 use std::time::Duration;
 
-/// How long one read waits before the loop looks at the clock (watchdog,
-/// summary, stop request).
+/// How long one HID read waits before the loop looks at the clock
+/// (watchdog, summary, stop request); serial reads wait
+/// [`serial::SERIAL_READ_TIMEOUT`].
 pub const READ_TIMEOUT: Duration = Duration::from_millis(20);
 
 /// An open device.
 pub trait Transport {
-    /// Waits up to [`READ_TIMEOUT`] for input. A serial transport returns
+    /// Waits a short while (at most 100 ms) for input. A serial transport returns
     /// whatever bytes arrived; a HID transport returns one report per call.
     /// `Ok(0)`: nothing arrived. An error means the device is lost.
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize>;

@@ -1,42 +1,61 @@
 //! The serial backend: 8N1, no flow control, opened exclusively.
+//!
+//! Reads are plain `read(2)` calls with the terminal's own read timer
+//! (`VMIN = 0`, `VTIME = 1`): a read returns as soon as a byte is there, or
+//! after [`SERIAL_READ_TIMEOUT`] with nothing. One system call per wake-up
+//! and no `poll`, which matters at 1 kHz.
 
-use std::io::{self, Read};
+use std::io;
+use std::os::fd::{AsRawFd, RawFd};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
-use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits};
+use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits, TTYPort};
 
-use super::{Hints, OpenError, Opener, READ_TIMEOUT, Transport, classify};
+use super::{Hints, OpenError, Opener, Transport, classify};
+
+/// How long a serial read waits for a byte.
+pub const SERIAL_READ_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// An open serial port.
 pub struct SerialTransport {
-    inner: Box<dyn SerialPort>,
+    inner: TTYPort,
+    fd: RawFd,
 }
 
 impl std::fmt::Debug for SerialTransport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SerialTransport")
             .field("port", &self.inner.name())
+            .field("fd", &self.fd)
             .finish()
     }
 }
 
 impl Transport for SerialTransport {
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        match self.inner.read(buf) {
-            Ok(0) => Err(io::Error::new(
+        // SAFETY: `buf` is valid for writes of its length; `fd` is open for
+        // as long as `self.inner` lives.
+        let n = unsafe { libc::read(self.fd, buf.as_mut_ptr().cast(), buf.len()) };
+        if n > 0 {
+            return Ok(n as usize);
+        }
+        if n < 0 {
+            let e = io::Error::last_os_error();
+            return match e.kind() {
+                io::ErrorKind::Interrupted | io::ErrorKind::WouldBlock => Ok(0),
+                _ => Err(e),
+            };
+        }
+        // 0: the read timer ran out, or the line was hung up (which also
+        // reads as 0, at once and forever).
+        if hung_up(self.fd) {
+            Err(io::Error::new(
                 io::ErrorKind::UnexpectedEof,
-                "the port hung up (end of file)",
-            )),
-            Ok(n) => Ok(n),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
-                ) =>
-            {
-                Ok(0)
-            }
-            Err(e) => Err(e),
+                "the port hung up (unplugged or closed)",
+            ))
+        } else {
+            Ok(0)
         }
     }
 
@@ -117,8 +136,8 @@ pub fn open(path: &Path, baud: u32) -> Result<SerialTransport, OpenError> {
         .parity(Parity::None)
         .stop_bits(StopBits::One)
         .flow_control(FlowControl::None)
-        .timeout(READ_TIMEOUT)
-        .open()
+        .timeout(SERIAL_READ_TIMEOUT)
+        .open_native()
         .map_err(|e| match e.kind {
             // serialport's name for "already locked by someone else".
             serialport::ErrorKind::NoDevice => OpenError::Busy {
@@ -144,7 +163,44 @@ pub fn open(path: &Path, baud: u32) -> Result<SerialTransport, OpenError> {
                 detail: e.description.clone(),
             },
         })?;
-    Ok(SerialTransport { inner })
+    let fd = inner.as_raw_fd();
+    set_read_timer(fd).map_err(|e| OpenError::Other {
+        device,
+        detail: format!("cannot set the read timer: {e}"),
+    })?;
+    Ok(SerialTransport { inner, fd })
+}
+
+/// `VMIN = 0`, `VTIME` = [`SERIAL_READ_TIMEOUT`] in deciseconds, through
+/// `termios2` so the baud rate serialport set (`BOTHER`) stays as it is.
+fn set_read_timer(fd: RawFd) -> io::Result<()> {
+    let vtime = (SERIAL_READ_TIMEOUT.as_millis() / 100).max(1) as libc::cc_t;
+    // SAFETY: termios2 is plain data; TCGETS2 fills it for a valid fd and
+    // TCSETS2 reads it; both fail cleanly (-1) on anything else.
+    unsafe {
+        let mut t: libc::termios2 = std::mem::zeroed();
+        if libc::ioctl(fd, libc::TCGETS2, &mut t) != 0 {
+            return Err(io::Error::last_os_error());
+        }
+        t.c_cc[libc::VMIN] = 0;
+        t.c_cc[libc::VTIME] = vtime;
+        if libc::ioctl(fd, libc::TCSETS2, &t) != 0 {
+            return Err(io::Error::last_os_error());
+        }
+    }
+    Ok(())
+}
+
+/// True when the terminal was hung up (unplugged adapter, closed pty).
+fn hung_up(fd: RawFd) -> bool {
+    let mut p = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one valid pollfd, zero timeout.
+    let r = unsafe { libc::poll(&mut p, 1, 0) };
+    r > 0 && p.revents & (libc::POLLHUP | libc::POLLERR | libc::POLLNVAL) != 0
 }
 
 #[cfg(test)]
