@@ -96,6 +96,8 @@ pub struct Driver<'a, O: Opener, K: Sink> {
     rate_hz: Option<f64>,
     rate_warned: bool,
     summary: Summary,
+    /// Start of the summary window, for a line forced early.
+    window_start: Instant,
     parse_mark: ParseCounters,
     window_mark: DriverCounters,
     clock_window: Option<ClockWindow>,
@@ -177,6 +179,7 @@ impl<'a, O: Opener, K: Sink> Driver<'a, O, K> {
             rate_hz,
             rate_warned: false,
             summary: Summary::new(Duration::from_secs(1)),
+            window_start: Instant::now(),
             parse_mark: ParseCounters::default(),
             window_mark: DriverCounters::default(),
             clock_window: None,
@@ -415,9 +418,17 @@ impl<'a, O: Opener, K: Sink> Driver<'a, O, K> {
     fn summarise(&mut self, force: bool) {
         let rate = match self.summary.due() {
             Some(r) => r,
-            None if force => 0.0,
+            None if force => {
+                // A partial window: its rate from its own length. The next
+                // window starts now.
+                let secs = self.window_start.elapsed().as_secs_f64().max(1e-3);
+                let n = self.counters.published - self.window_mark.published;
+                self.summary = Summary::new(Duration::from_secs(1));
+                n as f64 / secs
+            }
             None => return,
         };
+        self.window_start = Instant::now();
         let parse = self.decoder.counters();
         let p = parse.since(&self.parse_mark);
         self.parse_mark = parse;
@@ -499,6 +510,7 @@ impl<'a, O: Opener, K: Sink> Driver<'a, O, K> {
         if !force && rate > 0.0 {
             self.check_rate(rate);
         }
+
         self.last_window = Some(WindowReport {
             rate_hz: rate,
             parse: p,

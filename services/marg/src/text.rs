@@ -370,6 +370,15 @@ mod tests {
     }
 
     #[test]
+    fn the_readme_example_line_parses() {
+        let line = "$MARG,1234567,0.0123,-0.0040,0.0011,0.12,-0.05,9.79,21.40,-3.10,-40.25,24.5*05";
+        let r = parse_line(line.as_bytes(), "MARG", true).unwrap();
+        assert_eq!(r.t_device_ticks, Some(1_234_567));
+        assert_eq!(r.mag, Some([21.40, -3.10, -40.25]));
+        assert_eq!(r.temperature_c, Some(24.5));
+    }
+
+    #[test]
     fn empty_fields_mean_no_clock_or_no_sensor() {
         let r = parse("MARG,,1,2,3,,,,7,8,9").unwrap();
         assert_eq!(r.t_device_ticks, None);

@@ -301,3 +301,56 @@ fn a_replugged_port_is_reopened_and_streaming_resumes() {
         driver.log()
     );
 }
+
+#[test]
+fn calibrate_captures_the_device_and_fits_it() {
+    let dir = TempDir::new("capture");
+    // The device turned through every orientation: readings on an offset,
+    // stretched sphere, printed in mG, with the magnetometer's y mirrored.
+    let emu = Emulator::start(dir.path(), 500.0, |i| {
+        let n = 400.0;
+        let k = (i % 400) as f64;
+        let z = 1.0 - 2.0 * (k + 0.5) / n;
+        let s = (1.0 - z * z).sqrt();
+        let a = k * 2.399963;
+        let m = [
+            10.0 * (1.2 * 45.0 * s * a.cos() + 15.0),
+            -10.0 * (45.0 * s * a.sin() - 8.0),
+            10.0 * (45.0 * z + 20.0),
+        ];
+        Out::Bytes(line(i, [0.0; 3], [0.0, 0.0, 9.8], m))
+    });
+    let lab = dir.write(
+        "lab.toml",
+        &lab_text(
+            &emu.link,
+            500,
+            "units = { mag = \"mG\" }\naxes = { mag = [\"x\", \"-y\", \"z\"] }\n",
+        ),
+    );
+    let rec = dir.path().join("imu.rec");
+    let (ok, out, err) = common::run_to_end(&[
+        "calibrate",
+        "--config",
+        lab.to_str().unwrap(),
+        "--device-id",
+        "imu",
+        "--capture",
+        "2",
+        "--recording",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}\n{out}");
+    assert!(err.contains("directions"), "{err}");
+    let text = std::fs::read_to_string(&rec).unwrap();
+    assert!(
+        text.starts_with(trackbus_marg::calibrate::RECORDING_HEADER),
+        "{text:.200}"
+    );
+    assert!(text.lines().count() > 500, "{}", text.lines().count());
+    assert!(out.contains("[devices.imu.marg.mag_calibration]"), "{out}");
+    // The offset is found in the published frame: µT, y mirrored back.
+    assert!(out.contains("offset_ut = [15.0"), "{out}");
+    assert!(out.contains(", -8.0") || out.contains(", -7.9"), "{out}");
+    assert!(out.contains(", 20.0") || out.contains(", 19.9"), "{out}");
+}

@@ -1215,6 +1215,10 @@ temperature = { offset = 29, type = "i16", scale = 0.0625, add = 25.0 }
             ("port = \"p\"\n[limits]\ngyro = 3.0\n", "gyro"),
             (
                 "port = \"p\"\n[mag_calibration]\nmatrix = [[1.0]]\n",
+                "length 3",
+            ),
+            (
+                "port = \"p\"\n[mag_calibration]\nfield_ut = 48.0\n",
                 "offset_ut",
             ),
             ("port = \"p\"\n[clock]\nunit = \"s\"\n", "us"),
