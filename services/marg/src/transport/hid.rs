@@ -159,6 +159,10 @@ impl Opener for HidOpener {
         let sel = &self.selector;
         let h = hints(sel);
         let device = sel.describe();
+        let api = HidApi::new().map_err(|e| OpenError::Other {
+            device: device.clone(),
+            detail: format!("cannot list HID devices: {}", hid_message(&e)),
+        })?;
         let path = match sel {
             Selector::Path(p) => {
                 if let Err(e) = std::fs::metadata(p) {
@@ -167,10 +171,6 @@ impl Opener for HidOpener {
                 p.to_string_lossy().into_owned()
             }
             Selector::Ids { vid, pid, serial } => {
-                let api = HidApi::new().map_err(|e| OpenError::Other {
-                    device: device.clone(),
-                    detail: format!("cannot list HID devices: {}", hid_message(&e)),
-                })?;
                 let found = api.device_list().find(|d| {
                     d.vendor_id() == *vid
                         && d.product_id() == *pid
@@ -190,12 +190,6 @@ impl Opener for HidOpener {
         let c = CString::new(path.clone()).map_err(|_| OpenError::Other {
             device: device.clone(),
             detail: "the path contains a NUL byte".into(),
-        })?;
-        // `open_path` needs a context for its signature only; making one
-        // enumerates, so reuse is not worth it on the rare reopen.
-        let api = HidApi::new().map_err(|e| OpenError::Other {
-            device: device.clone(),
-            detail: format!("cannot start hidapi: {}", hid_message(&e)),
         })?;
         let dev = api
             .open_path(&c)

@@ -59,8 +59,9 @@ pub struct MargOptions {
     /// `/dev/serial/by-id/...` link survives re-plugging.
     #[serde(default)]
     pub port: Option<PathBuf>,
-    /// Serial baud rate, 8N1, no flow control. USB CDC devices ignore it,
-    /// but it is also used to estimate the time a record spent on the wire.
+    /// Serial baud rate, 8N1, no flow control. It also gives the time a
+    /// record spent on the wire (subtracted from `t_sample`); USB CDC
+    /// devices ignore the rate, so give them 12000000 (USB full speed).
     #[serde(default = "default_baud")]
     pub baud: u32,
     /// What the device sends on the serial port.
