@@ -26,13 +26,13 @@ fn a_killed_driver_goes_stale_within_two_periods_and_a_replacement_resumes() {
     let mut first = bus.sim(&lab, "a");
     {
         let client = bus.client();
-        let mut reader = wait_for(Duration::from_secs(20), "target t-a", || {
-            client.target("t-a").ok()
-        });
-        let mut stream = client.pose_stream().unwrap();
+        // The fusion service creates the status service last: once it is
+        // there, every other service is too.
         let mut status = wait_for(Duration::from_secs(20), "the status service", || {
             client.status().ok()
         });
+        let mut reader = client.target("t-a").unwrap();
+        let mut stream = client.pose_stream().unwrap();
         let fresh = wait_for(Duration::from_secs(20), "a fresh pose", || {
             reader.latest().filter(|r| r.state() == PoseState::Ok)
         });
