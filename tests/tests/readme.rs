@@ -68,12 +68,18 @@ fn the_client_and_the_schema_stay_light() {
 fn the_demo_registration_undoes_the_demo_tracker_frames() {
     use trackbus_support::lab::{DEMO_LAB, DEMO_REGISTRATION, Lab};
     let lab = Lab::parse(DEMO_LAB, None).unwrap();
-    let reg = trackbus_registration::Registration::parse(DEMO_REGISTRATION, std::path::Path::new("demo")).unwrap();
+    let reg =
+        trackbus_registration::Registration::parse(DEMO_REGISTRATION, std::path::Path::new("demo"))
+            .unwrap();
     for d in &lab.devices {
         let m = reg.systems[d.config.system_or(d.id.as_str())].display_from_tracker;
         let t = d.config.sim_options().tracker_from_display.isometry();
         let product = m.to_homogeneous() * t.to_homogeneous();
-        assert!((product - nalgebra::Matrix4::identity()).abs().max() < 1e-12, "{}: {product}", d.id);
+        assert!(
+            (product - nalgebra::Matrix4::identity()).abs().max() < 1e-12,
+            "{}: {product}",
+            d.id
+        );
     }
     let head = lab.device("head-tracker").unwrap().config.sim_options();
     let o = reg.targets["head"].sensor_from_target;

@@ -34,36 +34,8 @@ pub struct DriverCounters {
     pub failed_resets: u64,
 }
 
-/// Exponential backoff between reopen attempts.
-#[derive(Debug, Clone)]
-pub struct Backoff {
-    initial: Duration,
-    max: Duration,
-    next: Duration,
-}
-
-impl Backoff {
-    /// Starts at `initial`, doubles up to `max`.
-    pub fn new(initial: Duration, max: Duration) -> Self {
-        Self {
-            initial,
-            max,
-            next: initial,
-        }
-    }
-
-    /// The wait to use now; the one after is twice as long.
-    pub fn next_wait(&mut self) -> Duration {
-        let d = self.next;
-        self.next = (self.next * 2).min(self.max).max(self.initial);
-        d
-    }
-
-    /// Back to the initial wait (after the unit streamed again).
-    pub fn reset(&mut self) {
-        self.next = self.initial;
-    }
-}
+/// Exponential backoff between reopen attempts (shared by every driver).
+pub use trackbus_support::Backoff;
 
 /// How a streaming phase ended.
 #[derive(Debug)]
@@ -427,15 +399,6 @@ pub fn error_chain(e: &dyn std::error::Error) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn backoff_doubles_up_to_the_limit_and_resets() {
-        let mut b = Backoff::new(Duration::from_millis(250), Duration::from_secs(1));
-        let waits: Vec<_> = (0..5).map(|_| b.next_wait().as_millis()).collect();
-        assert_eq!(waits, [250, 500, 1000, 1000, 1000]);
-        b.reset();
-        assert_eq!(b.next_wait().as_millis(), 250);
-    }
 
     #[test]
     fn stamps_subtract_one_byte_and_the_device_latency() {

@@ -21,7 +21,7 @@ pub mod summary;
 pub use cli::{BusArgs, DriverArgs, DriverSetup, SetupError};
 pub use lab::{DriverKind, Lab, LabError, WaitStrategy};
 pub use logging::LogFormat;
-pub use pace::{Pacer, RateLimit};
+pub use pace::{Backoff, Pacer, RateLimit};
 pub use publish::{RawPublisher, Stamps, driver_node_name, join};
 pub use shutdown::Shutdown;
 pub use summary::Summary;

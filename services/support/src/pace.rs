@@ -1,5 +1,6 @@
 //! Timing of a driver's publish loop: a drift-free schedule at a fixed rate,
-//! and a limiter that thins a faster device stream down to the rate asked for.
+//! a limiter that thins a faster device stream down to the rate asked for,
+//! and the backoff between reconnect attempts.
 
 use std::time::Duration;
 
@@ -98,9 +99,53 @@ impl RateLimit {
     }
 }
 
+/// Delays between reconnect attempts: `initial`, doubling after every
+/// failure up to `max`; back to `initial` after a healthy session.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    initial: Duration,
+    max: Duration,
+    next: Duration,
+}
+
+impl Backoff {
+    /// Starts at `initial`, doubles up to `max`.
+    pub fn new(initial: Duration, max: Duration) -> Self {
+        Self {
+            initial,
+            max: max.max(initial),
+            next: initial,
+        }
+    }
+
+    /// The wait to use now; the one after is twice as long.
+    pub fn next_wait(&mut self) -> Duration {
+        let d = self.next;
+        self.next = (self.next * 2).min(self.max);
+        d
+    }
+
+    /// Back to the initial wait (after the device streamed again).
+    pub fn reset(&mut self) {
+        self.next = self.initial;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn backoff_doubles_up_to_the_cap_and_resets() {
+        let mut b = Backoff::new(Duration::from_millis(250), Duration::from_secs(1));
+        let waits: Vec<_> = (0..5).map(|_| b.next_wait().as_millis()).collect();
+        assert_eq!(waits, [250, 500, 1000, 1000, 1000]);
+        b.reset();
+        assert_eq!(b.next_wait().as_millis(), 250);
+        let mut odd = Backoff::new(Duration::from_millis(100), Duration::from_millis(350));
+        let waits: Vec<_> = (0..4).map(|_| odd.next_wait().as_millis()).collect();
+        assert_eq!(waits, [100, 200, 350, 350]);
+    }
 
     #[test]
     fn rate_limit_thins_a_fast_stream_to_the_rate() {

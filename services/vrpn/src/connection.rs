@@ -16,9 +16,9 @@ use std::os::fd::AsRawFd;
 use std::time::Duration;
 
 use trackbus_schema::{Pose6, UNIT_QUATERNION_TOLERANCE, now_nanos};
-use trackbus_support::Shutdown;
 use trackbus_support::lab::vrpn::{AddressError, TrackerAddress, VrpnOptions, VrpnTransport};
 use trackbus_support::publish::Stamps;
+use trackbus_support::{Backoff, Shutdown};
 
 use crate::codec::{
     self, CONTROL_SENDER, CONTROL_TYPES, CookieError, Dispatcher, Frame, FrameError, Message,
@@ -378,38 +378,6 @@ fn wait_readable(
 
 // ---------------------------------------------------------------- client
 
-/// Reconnect delays: `initial`, doubling after every failure up to `max`;
-/// back to `initial` after a healthy session.
-#[derive(Debug, Clone)]
-pub struct Backoff {
-    initial: u64,
-    max: u64,
-    next: u64,
-}
-
-impl Backoff {
-    /// Delays from `initial_nanos` up to `max_nanos`.
-    pub fn new(initial_nanos: u64, max_nanos: u64) -> Self {
-        Self {
-            initial: initial_nanos,
-            max: max_nanos.max(initial_nanos),
-            next: initial_nanos,
-        }
-    }
-
-    /// The delay before the next attempt; the one after doubles.
-    pub fn next_delay(&mut self) -> u64 {
-        let d = self.next;
-        self.next = d.saturating_mul(2).min(self.max);
-        d
-    }
-
-    /// Starts again from the initial delay.
-    pub fn reset(&mut self) {
-        self.next = self.initial;
-    }
-}
-
 /// A VRPN client for one device that keeps reconnecting until stopped.
 #[derive(Debug)]
 pub struct Client {
@@ -436,7 +404,10 @@ impl Client {
     pub fn run(&mut self, sink: &mut impl Sink, shutdown: &Shutdown) {
         let cfg = &self.cfg;
         let stats = &mut self.stats;
-        let mut backoff = Backoff::new(cfg.retry_initial_nanos, cfg.retry_max_nanos);
+        let mut backoff = Backoff::new(
+            Duration::from_nanos(cfg.retry_initial_nanos),
+            Duration::from_nanos(cfg.retry_max_nanos),
+        );
         let mut ever_connected = false;
         let mut last_failure: Option<(String, u64)> = None;
         while !shutdown.requested() {
@@ -464,7 +435,7 @@ impl Client {
                     if now_nanos() - started >= HEALTHY_NANOS {
                         backoff.reset();
                     }
-                    delay = backoff.next_delay();
+                    delay = backoff.next_wait().as_nanos() as u64;
                     let msg = error_chain(&e);
                     tracing::warn!(
                         server = %cfg.address,
@@ -476,7 +447,7 @@ impl Client {
                 }
                 Err(SessionError::Stopped) => break,
                 Err(e) => {
-                    delay = backoff.next_delay();
+                    delay = backoff.next_wait().as_nanos() as u64;
                     stats.link = Link::Down;
                     stats.failed_attempts += 1;
                     if e.is_protocol() {
@@ -1243,15 +1214,6 @@ impl Core<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn backoff_doubles_up_to_the_cap_and_resets() {
-        let mut b = Backoff::new(50, 400);
-        let d: Vec<u64> = (0..6).map(|_| b.next_delay()).collect();
-        assert_eq!(d, [50, 100, 200, 400, 400, 400]);
-        b.reset();
-        assert_eq!(b.next_delay(), 50);
-    }
 
     #[test]
     fn sensor_selection() {

@@ -125,49 +125,12 @@ pub(crate) struct Hints {
     pub busy: String,
 }
 
-/// Exponential backoff between reopen attempts.
-#[derive(Debug, Clone)]
-pub struct Backoff {
-    initial: Duration,
-    max: Duration,
-    next: Duration,
-}
-
-impl Backoff {
-    /// Starts at `initial`, doubles up to `max`.
-    pub fn new(initial: Duration, max: Duration) -> Self {
-        Self {
-            initial,
-            max,
-            next: initial,
-        }
-    }
-
-    /// The wait to use now; the one after is twice as long.
-    pub fn next_wait(&mut self) -> Duration {
-        let d = self.next;
-        self.next = (self.next * 2).min(self.max).max(self.initial);
-        d
-    }
-
-    /// Back to the initial wait (after the device streamed again).
-    pub fn reset(&mut self) {
-        self.next = self.initial;
-    }
-}
+/// Exponential backoff between reopen attempts (shared by every driver).
+pub use trackbus_support::Backoff;
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn backoff_doubles_to_its_cap_and_resets() {
-        let mut b = Backoff::new(Duration::from_millis(100), Duration::from_millis(350));
-        let waits: Vec<u128> = (0..4).map(|_| b.next_wait().as_millis()).collect();
-        assert_eq!(waits, [100, 200, 350, 350]);
-        b.reset();
-        assert_eq!(b.next_wait().as_millis(), 100);
-    }
 
     #[test]
     fn open_errors_name_the_device_and_the_remedy() {
