@@ -31,7 +31,7 @@ use crate::model::TrackerModel;
 ///
 /// Its options come from `[devices.<id>.sim]` in the lab file given with
 /// --config; without one it runs one sensor on a figure-eight. Ground truth
-/// is published on <bus>/v1/truth/<device-id>.
+/// is published on BUS/v1/truth/DEVICE-ID.
 #[derive(Debug, Parser)]
 #[command(name = "trackbus-sim", version)]
 struct Args {
