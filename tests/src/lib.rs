@@ -384,3 +384,40 @@ pub fn sim_lab(devices: &[(&str, f64, &str)], extra: &str) -> String {
     }
     s
 }
+
+/// The ground truth a simulated device publishes (`<bus>/v1/truth/<device>`),
+/// waiting for the device to create it.
+pub fn truth_reader(
+    bus: &trackbus_client::Bus,
+    device: &str,
+) -> iceoryx2::port::subscriber::Subscriber<
+    ipc::Service,
+    trackbus_schema::RawSample,
+    trackbus_schema::RawHeader,
+> {
+    let name = bus
+        .name()
+        .truth_service(&trackbus_schema::Name::new(device).expect("device id"))
+        .expect("truth service name");
+    let service = wait_for(Duration::from_secs(20), "the truth service", || {
+        bus.node()
+            .service_builder(&name)
+            .publish_subscribe::<trackbus_schema::RawSample>()
+            .user_header::<trackbus_schema::RawHeader>()
+            .open()
+            .ok()
+    });
+    service
+        .subscriber_builder()
+        .buffer_size(1024)
+        .create()
+        .expect("a truth subscriber")
+}
+
+/// The pose of a ground-truth sample.
+pub fn truth_pose(s: &trackbus_schema::RawSample) -> nalgebra::Isometry3<f64> {
+    match s.measurement() {
+        Ok(trackbus_schema::Measurement::Pose(p)) => p.to_isometry().expect("a valid truth pose"),
+        other => panic!("truth is not a pose: {other:?}"),
+    }
+}

@@ -7,12 +7,11 @@
 use std::collections::HashMap;
 use std::time::Duration;
 
-use iceoryx2::prelude::ipc;
 use nalgebra::{Isometry3, Similarity3};
 use trackbus_registration::{Registration, SystemRegistration, TargetRegistration};
-use trackbus_schema::{BusName, Measurement, Name, PoseState, RawHeader, RawSample};
+use trackbus_schema::PoseState;
 use trackbus_support::lab::Offset;
-use trackbus_tests::{TestBus, wait_for};
+use trackbus_tests::{TestBus, truth_pose, truth_reader, wait_for};
 
 const T_A: Offset = Offset {
     translation_m: [0.3, -0.4, 0.1],
@@ -93,43 +92,6 @@ pub fn exact_registration() -> Registration {
     r
 }
 
-fn truth_reader(
-    bus: &trackbus_client::Bus,
-    device: &str,
-) -> iceoryx2::port::subscriber::Subscriber<ipc::Service, RawSample, RawHeader> {
-    let name = BusName::new(bus.name().as_str())
-        .unwrap()
-        .truth_service(&Name::new(device).unwrap())
-        .unwrap();
-    let service = wait_for(Duration::from_secs(20), "the truth service", || {
-        match bus
-            .node()
-            .service_builder(&name)
-            .publish_subscribe::<RawSample>()
-            .user_header::<RawHeader>()
-            .open()
-        {
-            Ok(s) => Some(s),
-            Err(e) => {
-                eprintln!("truth open: {e:?}");
-                None
-            }
-        }
-    });
-    service
-        .subscriber_builder()
-        .buffer_size(1024)
-        .create()
-        .unwrap()
-}
-
-fn pose_of(s: &RawSample) -> Isometry3<f64> {
-    match s.measurement().unwrap() {
-        Measurement::Pose(p) => p.to_isometry().unwrap(),
-        other => panic!("truth is not a pose: {other:?}"),
-    }
-}
-
 #[test]
 fn poses_from_two_drivers_match_the_truth_in_display_coordinates() {
     let bus = TestBus::new("flow");
@@ -158,7 +120,7 @@ fn poses_from_two_drivers_match_the_truth_in_display_coordinates() {
                 for sub in [&truth_a, &truth_b] {
                     while let Ok(Some(s)) = sub.receive() {
                         let h = s.user_header();
-                        truth.insert((h.device.to_string(), h.session, h.seq), pose_of(&s));
+                        truth.insert((h.device.to_string(), h.session, h.seq), truth_pose(&s));
                     }
                 }
                 while let Some(p) = stream.try_next() {

@@ -21,9 +21,9 @@ use nalgebra::{Isometry3, Point3, Similarity3, Translation3, Vector3};
 use trackbus_client::PoseStream;
 use trackbus_registration::file::backup_path;
 use trackbus_registration::{Registration, SystemRegistration};
-use trackbus_schema::{BusName, Measurement, Name, PoseState, RawHeader, RawSample};
+use trackbus_schema::{PoseState, RawHeader, RawSample};
 use trackbus_support::lab::Offset;
-use trackbus_tests::{TestBus, wait_for};
+use trackbus_tests::{TestBus, truth_pose, truth_reader, wait_for};
 
 /// Where the simulated tracker's frame is: `tracker_from_display`.
 const T: Offset = Offset {
@@ -148,36 +148,6 @@ fn register_ok(bus: &TestBus, lab: &Path, args: &[&str]) -> String {
     out
 }
 
-fn truth_reader(
-    bus: &trackbus_client::Bus,
-    device: &str,
-) -> iceoryx2::port::subscriber::Subscriber<ipc::Service, RawSample, RawHeader> {
-    let name = BusName::new(bus.name().as_str())
-        .unwrap()
-        .truth_service(&Name::new(device).unwrap())
-        .unwrap();
-    let service = wait_for(Duration::from_secs(20), "the truth service", || {
-        bus.node()
-            .service_builder(&name)
-            .publish_subscribe::<RawSample>()
-            .user_header::<RawHeader>()
-            .open()
-            .ok()
-    });
-    service
-        .subscriber_builder()
-        .buffer_size(1024)
-        .create()
-        .unwrap()
-}
-
-fn pose_of(s: &RawSample) -> Isometry3<f64> {
-    match s.measurement().unwrap() {
-        Measurement::Pose(p) => p.to_isometry().unwrap(),
-        other => panic!("truth is not a pose: {other:?}"),
-    }
-}
-
 /// Worst errors of fused poses against the truth, per target.
 #[derive(Debug, Default, Clone, Copy)]
 struct Worst {
@@ -203,7 +173,7 @@ fn compare_with_truth(
         || {
             while let Ok(Some(s)) = truth.receive() {
                 let h = s.user_header();
-                seen.insert((h.session, h.seq), pose_of(&s));
+                seen.insert((h.session, h.seq), truth_pose(&s));
             }
             while let Some(p) = stream.try_next() {
                 if p.pose.state() != PoseState::Ok {
