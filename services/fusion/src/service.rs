@@ -22,6 +22,7 @@ use trackbus_schema::{
 };
 use trackbus_support::lab::{Lab, WaitStrategy};
 use trackbus_support::shutdown::Shutdown;
+use trackbus_support::stats::Percentiles;
 
 use crate::devices::{Admission, DeviceTable};
 use crate::reload::{RegistrationState, Reload};
@@ -626,14 +627,14 @@ impl<S: Service> Fusion<S> {
         }
         let w = std::mem::take(&mut self.window);
         let mut e2e = w.e2e;
-        let (p50, p99) = percentiles(&mut e2e);
+        let p = Percentiles::of(&mut e2e);
         let dropped: u64 = self.devices.entries().iter().map(|e| e.dropped).sum();
         let rejected: u64 = self.devices.entries().iter().map(|e| e.rejected).sum();
         tracing::info!(
             raw_hz = w.raw,
             poses_hz = w.poses,
-            sample_to_out_p50_us = p50 / 1000,
-            sample_to_out_p99_us = p99 / 1000,
+            sample_to_out_p50_us = p.p50 / 1000,
+            sample_to_out_p99_us = p.p99 / 1000,
             dropped,
             rejected,
             "summary"
@@ -645,15 +646,6 @@ impl<S: Service> Fusion<S> {
             }
         }
     }
-}
-
-fn percentiles(v: &mut [u64]) -> (u64, u64) {
-    if v.is_empty() {
-        return (0, 0);
-    }
-    v.sort_unstable();
-    let at = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
-    (at(0.5), at(0.99))
 }
 
 /// Checks a raw sample: `Ok(Some)` a usable reading, `Ok(None)` a kind that
@@ -715,12 +707,5 @@ mod tests {
             }),
         );
         assert!(validate(&big).unwrap_err().contains("norm"));
-    }
-
-    #[test]
-    fn percentiles_pick_nearest_rank() {
-        let mut v: Vec<u64> = (1..=100).rev().collect();
-        assert_eq!(percentiles(&mut v), (51, 99));
-        assert_eq!(percentiles(&mut []), (0, 0));
     }
 }

@@ -8,7 +8,8 @@
 //! - [`logging`]: tracing on stderr, text or JSON, iceoryx2's log routed in;
 //! - [`shutdown`]: clean stop on Ctrl-C and SIGTERM;
 //! - [`pace`]: a drift-free publish schedule and a rate limiter;
-//! - [`summary`]: the one line per second a process logs.
+//! - [`summary`]: the one line per second a process logs;
+//! - [`stats`]: nearest-rank percentiles.
 
 pub mod cli;
 pub mod lab;
@@ -16,6 +17,7 @@ pub mod logging;
 pub mod pace;
 pub mod publish;
 pub mod shutdown;
+pub mod stats;
 pub mod summary;
 
 pub use cli::{BusArgs, DriverArgs, DriverSetup, SetupError};

@@ -27,6 +27,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::{NodeBuilder, SignalHandlingMode, ipc};
 use trackbus_schema::{BusName, Measurement, Name, Pose6, RawHeader, RawSample, now_nanos};
+use trackbus_support::stats::Percentiles;
 use trackbus_support::{RawPublisher, Shutdown, Stamps};
 
 #[derive(Debug, Parser)]
@@ -177,41 +178,16 @@ fn main() -> Result<()> {
 // ---------------------------------------------------------------- helpers
 
 /// Nearest-rank percentiles, ns.
-#[derive(Debug, Clone, Copy, Default)]
-struct Pct {
-    n: usize,
-    p50: u64,
-    p90: u64,
-    p99: u64,
-    max: u64,
-}
-
-fn pct(v: &mut [u64]) -> Pct {
-    if v.is_empty() {
-        return Pct::default();
-    }
-    v.sort_unstable();
-    let n = v.len();
-    let r = |q: f64| v[((q * n as f64).ceil() as usize).clamp(1, n) - 1];
-    Pct {
-        n,
-        p50: r(0.5),
-        p90: r(0.9),
-        p99: r(0.99),
-        max: v[n - 1],
-    }
-}
-
-fn emit(p: &Pct, extra: &str) {
+fn emit(p: &Percentiles, extra: &str) {
     println!(
         "RESULT n={} p50={} p90={} p99={} max={} {extra}",
         p.n, p.p50, p.p90, p.p99, p.max
     );
 }
 
-fn parse_result(line: &str) -> Option<(Pct, String)> {
+fn parse_result(line: &str) -> Option<(Percentiles, String)> {
     let rest = line.strip_prefix("RESULT ")?;
-    let mut p = Pct::default();
+    let mut p = Percentiles::default();
     let mut extra = Vec::new();
     for kv in rest.split_whitespace() {
         let (k, v) = kv.split_once('=')?;
@@ -261,7 +237,7 @@ fn sibling(name: &str) -> Result<PathBuf> {
     Ok(p)
 }
 
-fn collect_result(child: &mut Child) -> Result<(Pct, String)> {
+fn collect_result(child: &mut Child) -> Result<(Percentiles, String)> {
     let out = child.stdout.take().context("stdout")?;
     let mut found = None;
     for line in BufReader::new(out).lines() {
@@ -455,7 +431,7 @@ fn raw_sink(bus: &str, wait: Wait, count: u64, warmup: u64) -> Result<()> {
             std::hint::spin_loop();
         }
     }
-    emit(&pct(&mut lat), &format!("lost={lost}"));
+    emit(&Percentiles::of(&mut lat), &format!("lost={lost}"));
     Ok(())
 }
 
@@ -533,7 +509,7 @@ fn udp_sink(bind: &str, wait: Wait, count: u64, warmup: u64) -> Result<()> {
             std::hint::spin_loop();
         }
     }
-    emit(&pct(&mut lat), &format!("lost={lost}"));
+    emit(&Percentiles::of(&mut lat), &format!("lost={lost}"));
     Ok(())
 }
 
@@ -611,7 +587,7 @@ fn tb_sink(bus: &str, target: &str, wait: Wait, count: u64, warmup: u64) -> Resu
             lat.push(r.t_read_nanos.saturating_sub(r.header.t_publish_nanos));
         }
     }
-    emit(&pct(&mut lat), &format!("superseded={lost}"));
+    emit(&Percentiles::of(&mut lat), &format!("superseded={lost}"));
     Ok(())
 }
 
@@ -651,9 +627,9 @@ fn latest_cost(bus: &str, target: &str, calls: u64) -> Result<()> {
         let t1 = now_nanos();
         clock.push(t1 - t0);
     }
-    let c = pct(&mut clock);
+    let c = Percentiles::of(&mut clock);
     emit(
-        &pct(&mut v),
+        &Percentiles::of(&mut v),
         &format!("clock_p50={} sink={}", c.p50, (sink > 0.0) as u8),
     );
     Ok(())
@@ -675,7 +651,7 @@ fn lab_text(devices: usize, wait: &str) -> String {
 
 struct Run {
     label: String,
-    result: (Pct, String),
+    result: (Percentiles, String),
 }
 
 fn run_raw(me: &Me, bus: &str, wait: Wait, args: &Args) -> Result<Run> {
@@ -786,7 +762,7 @@ fn run_trackbus(me: &Me, dir: &Path, bus: &str, wait: Wait, args: &Args) -> Resu
     })
 }
 
-fn run_latest(me: &Me, dir: &Path, bus: &str, readers: usize) -> Result<(Pct, u64)> {
+fn run_latest(me: &Me, dir: &Path, bus: &str, readers: usize) -> Result<(Percentiles, u64)> {
     let f = fusion(dir, bus, 1, "event")?;
     let src = me.spawn(&[
         "tb-src".into(),
@@ -840,14 +816,15 @@ fn run_latest(me: &Me, dir: &Path, bus: &str, readers: usize) -> Result<(Pct, u6
     stop(src);
     stop(f);
     trackbus_tests::sweep_bus(bus);
-    let p = pct(&mut p50s);
-    let c = pct(&mut clock);
+    let p = Percentiles::of(&mut p50s);
+    let c = Percentiles::of(&mut clock);
     Ok((
-        Pct {
+        Percentiles {
             n: readers,
             p50: p.p50,
             p90: p.p90,
             p99,
+            p999: p99, // only the median of p50s and the worst p99 are aggregated
             max: p.max,
         },
         c.p50,
