@@ -39,8 +39,24 @@ fn a_killed_driver_goes_stale_within_two_periods_and_a_replacement_resumes() {
         let old_session = fresh.header.sources[0].session;
         assert_running(&mut [&mut fusion, &mut first]);
 
-        first.kill9();
+        // A fresh pose on the stream first; a VM stall before the kill may
+        // also make the target stale for a moment, so only a stale pose
+        // declared after the kill counts.
         let mut last_ok_in = 0;
+        wait_for(
+            Duration::from_secs(10),
+            "a fresh pose on the stream",
+            || {
+                while let Some(p) = stream.try_next() {
+                    if p.pose.target.as_str() == "t-a" && p.pose.state() == PoseState::Ok {
+                        last_ok_in = p.header.t_fusion_in_nanos;
+                    }
+                }
+                (last_ok_in > 0).then_some(())
+            },
+        );
+        let t_kill = trackbus_schema::now_nanos();
+        first.kill9();
         let stale = wait_for(
             Duration::from_secs(10),
             "a stale pose on the stream",
@@ -51,7 +67,7 @@ fn a_killed_driver_goes_stale_within_two_periods_and_a_replacement_resumes() {
                     }
                     match p.pose.state() {
                         PoseState::Ok => last_ok_in = p.header.t_fusion_in_nanos,
-                        PoseState::Stale => return Some(p),
+                        PoseState::Stale if p.header.t_fusion_in_nanos > t_kill => return Some(p),
                         _ => {}
                     }
                 }
