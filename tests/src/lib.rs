@@ -231,9 +231,13 @@ pub struct Proc {
     pid: u32,
     stderr: Arc<Mutex<String>>,
     stdout: Arc<Mutex<String>>,
+    collectors: Vec<std::thread::JoinHandle<()>>,
 }
 
-fn collect(reader: impl std::io::Read + Send + 'static, into: Arc<Mutex<String>>) {
+fn collect(
+    reader: impl std::io::Read + Send + 'static,
+    into: Arc<Mutex<String>>,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         for line in BufReader::new(reader).lines() {
             let Ok(line) = line else { break };
@@ -242,7 +246,7 @@ fn collect(reader: impl std::io::Read + Send + 'static, into: Arc<Mutex<String>>
                 s.push('\n');
             }
         }
-    });
+    })
 }
 
 impl Proc {
@@ -260,17 +264,19 @@ impl Proc {
             .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
         let stderr = Arc::new(Mutex::new(String::new()));
         let stdout = Arc::new(Mutex::new(String::new()));
+        let mut collectors = Vec::new();
         if let Some(e) = child.stderr.take() {
-            collect(e, stderr.clone());
+            collectors.push(collect(e, stderr.clone()));
         }
         if let Some(o) = child.stdout.take() {
-            collect(o, stdout.clone());
+            collectors.push(collect(o, stdout.clone()));
         }
         Self {
             pid: child.id(),
             child: Some(child),
             stderr,
             stdout,
+            collectors,
         }
     }
 
@@ -300,7 +306,9 @@ impl Proc {
     /// `kill -9`, and reap.
     pub fn kill9(&mut self) -> Option<ExitStatus> {
         self.signal(libc::SIGKILL);
-        self.child.take().and_then(|mut c| c.wait().ok())
+        let status = self.child.take().and_then(|mut c| c.wait().ok());
+        self.join_collectors();
+        status
     }
 
     /// SIGTERM, then waits up to `timeout` for a clean exit (SIGKILL after).
@@ -316,16 +324,33 @@ impl Proc {
             return (None, true);
         };
         let deadline = Instant::now() + timeout;
-        loop {
+        let result = loop {
             match child.try_wait() {
-                Ok(Some(s)) => return (Some(s), true),
+                Ok(Some(s)) => break (Some(s), true),
                 Ok(None) if Instant::now() < deadline => {
                     std::thread::sleep(Duration::from_millis(10))
                 }
                 _ => {
                     let _ = child.kill();
-                    return (child.wait().ok(), false);
+                    break (child.wait().ok(), false);
                 }
+            }
+        };
+        self.join_collectors();
+        result
+    }
+
+    /// Waits until everything the process wrote is collected (its pipes end
+    /// when it and its children are gone). Children that outlive it keep
+    /// the pipes open, so this gives up after 5 s.
+    fn join_collectors(&mut self) {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        for h in std::mem::take(&mut self.collectors) {
+            while !h.is_finished() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if h.is_finished() {
+                let _ = h.join();
             }
         }
     }
