@@ -1,0 +1,1 @@
+//! Filters shared by the fusion service and the trackbus command: the Madgwick MARG/IMU orientation filter, pose smoothing (moving average, One-Euro), and the opto-inertial hand-tracker math of seed 001
