@@ -6,7 +6,6 @@
 //! measured end to end.
 
 mod model;
-mod script;
 
 use std::process::ExitCode;
 use std::time::Duration;

@@ -5,7 +5,6 @@
 //! Everything here is a pure function of the options, the seed and time, so
 //! the model is tested without a bus.
 
-use std::f64::consts::TAU;
 use std::path::Path;
 
 use nalgebra::{Isometry3, Translation3, Unit, UnitQuaternion, Vector3};
@@ -14,7 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal, StandardNormal};
 use trackbus_support::lab::{SimOptions, SimSensor, Trajectory};
 
-use crate::script::{Script, ScriptError};
+use trackbus_support::motion::{self, Script, ScriptError, euler_deg};
 
 /// Why the model cannot be built.
 #[derive(Debug, thiserror::Error)]
@@ -70,7 +69,7 @@ impl std::fmt::Debug for TrackerModel {
 impl TrackerModel {
     /// The model for `options`; CSV paths are resolved against `base_dir`.
     pub fn new(options: &SimOptions, base_dir: &Path, seed: u64) -> Result<Self, ModelError> {
-        let mut rng = StdRng::seed_from_u64(seed);
+        let rng = StdRng::seed_from_u64(seed);
         let mut sensors = Vec::with_capacity(options.sensors.len());
         for (i, spec) in options.sensors.iter().enumerate() {
             let script = match (&spec.trajectory, &spec.csv) {
@@ -87,7 +86,9 @@ impl TrackerModel {
                 }
                 _ => None,
             };
-            let tremor_phase = std::array::from_fn(|_| rng.random::<f64>() * TAU);
+            // From the seed alone, so another simulated device with the
+            // same seed (a camera seeing this body) has the same tremor.
+            let tremor_phase = motion::tremor_phases(seed, i);
             sensors.push(SensorModel {
                 spec: spec.clone(),
                 target_from_sensor: spec.mount.isometry().inverse(),
@@ -158,116 +159,35 @@ impl TrackerModel {
     pub fn truth(&mut self, sensor: usize, t_s: f64) -> Isometry3<f64> {
         let s = &mut self.sensors[sensor];
         let spec = &s.spec;
+        if let Some(pose) = motion::path_pose(spec, t_s, s.script.as_ref(), &s.tremor_phase) {
+            return pose;
+        }
+        // Random walk (the one trajectory that is not a function of time):
+        // Ornstein–Uhlenbeck, mean-reverting to the centre with stationary
+        // spread `radius_m`, correlation time `period_s`.
         let c = Vector3::from(spec.center_m);
         let base = euler_deg(spec.rotation_deg);
-        let w = TAU / spec.period_s;
-        let phase = spec.phase_deg.to_radians();
-        let a = w * t_s + phase;
-        match spec.trajectory {
-            Trajectory::Static => Isometry3::from_parts(Translation3::from(c), base),
-            Trajectory::Circle => {
-                let p = c + spec.radius_m * Vector3::new(a.cos(), a.sin(), 0.0);
-                let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), a) * base;
-                Isometry3::from_parts(Translation3::from(p), r)
-            }
-            Trajectory::FigureEight => {
-                let p = c + spec.radius_m * Vector3::new(a.sin(), 0.5 * (2.0 * a).sin(), 0.0);
-                let r = UnitQuaternion::from_euler_angles(
-                    0.2 * (2.0 * a).sin(),
-                    0.35 * a.sin(),
-                    0.1 * a.cos(),
-                ) * base;
-                Isometry3::from_parts(Translation3::from(p), r)
-            }
-            Trajectory::RandomWalk => {
-                // Ornstein–Uhlenbeck: mean-reverting to the centre with
-                // stationary spread `radius_m`, correlation time `period_s`.
-                let tau = spec.period_s;
-                let sigma = spec.radius_m;
-                let (t_prev, pos, ang) =
-                    s.walk
-                        .get_or_insert((t_s, Vector3::zeros(), Vector3::zeros()));
-                let dt = (t_s - *t_prev).max(0.0);
-                *t_prev = t_s;
-                if dt > 0.0 {
-                    let decay = (-dt / tau).exp();
-                    let spread = sigma * (1.0 - decay * decay).sqrt();
-                    let ang_spread = 0.3 * (1.0 - decay * decay).sqrt();
-                    for k in 0..3 {
-                        let n: f64 = self.rng.sample(StandardNormal);
-                        pos[k] = pos[k] * decay + spread * n;
-                        let m: f64 = self.rng.sample(StandardNormal);
-                        ang[k] = ang[k] * decay + ang_spread * m;
-                    }
-                }
-                let r = UnitQuaternion::from_scaled_axis(*ang) * base;
-                Isometry3::from_parts(Translation3::from(c + *pos), r)
-            }
-            Trajectory::Csv => match &s.script {
-                Some(script) => script.at(t_s),
-                None => Isometry3::from_parts(Translation3::from(c), base),
-            },
-            Trajectory::Hold => {
-                // Physiological tremor: 8–12 Hz, a few tenths of a millimetre,
-                // on top of a constant placement error.
-                let tremor = |k: usize, f: f64| (TAU * f * t_s + s.tremor_phase[k]).sin();
-                let amp = spec.tremor_m / 3f64.sqrt();
-                let jitter = Vector3::new(
-                    amp * (tremor(0, 8.3) + 0.5 * tremor(3, 11.7)),
-                    amp * (tremor(1, 9.6) + 0.5 * tremor(4, 10.2)),
-                    amp * (tremor(2, 10.9) + 0.5 * tremor(5, 8.8)),
-                );
-                let (held, turn) = hold_place(spec, t_s);
-                let p = held + Vector3::from(spec.hold_error_m) + jitter;
-                let ang_amp = (0.1f64).to_radians() * spec.tremor_m / 0.0005;
-                let wobble = UnitQuaternion::from_euler_angles(
-                    ang_amp * tremor(3, 9.1),
-                    ang_amp * tremor(4, 10.4),
-                    ang_amp * tremor(5, 11.3),
-                );
-                let r = wobble * turn * euler_deg(spec.hold_error_deg) * base;
-                Isometry3::from_parts(Translation3::from(p), r)
+        let tau = spec.period_s;
+        let sigma = spec.radius_m;
+        let (t_prev, pos, ang) = s
+            .walk
+            .get_or_insert((t_s, Vector3::zeros(), Vector3::zeros()));
+        let dt = (t_s - *t_prev).max(0.0);
+        *t_prev = t_s;
+        if dt > 0.0 {
+            let decay = (-dt / tau).exp();
+            let spread = sigma * (1.0 - decay * decay).sqrt();
+            let ang_spread = 0.3 * (1.0 - decay * decay).sqrt();
+            for k in 0..3 {
+                let n: f64 = self.rng.sample(StandardNormal);
+                pos[k] = pos[k] * decay + spread * n;
+                let m: f64 = self.rng.sample(StandardNormal);
+                ang[k] = ang[k] * decay + ang_spread * m;
             }
         }
+        let r = UnitQuaternion::from_scaled_axis(*ang) * base;
+        Isometry3::from_parts(Translation3::from(c + *pos), r)
     }
-}
-
-/// Where a person doing `trajectory = "hold"` has the body at `t_s`, and
-/// how it is turned on the way: holds of `hold_s` at each point in turn,
-/// moves of `move_s` between them (lifted towards the viewer and turned a
-/// little on the way; with one point, away and back).
-fn hold_place(spec: &SimSensor, t_s: f64) -> (Vector3<f64>, UnitQuaternion<f64>) {
-    let points = spec.hold_points();
-    let first = Vector3::from(points[0]);
-    if spec.hold_s <= 0.0 || spec.move_s <= 0.0 {
-        return (first, UnitQuaternion::identity());
-    }
-    let cycle = spec.hold_s + spec.move_s;
-    let k = (t_s.max(0.0) / cycle).floor();
-    let u = t_s.max(0.0) - k * cycle;
-    let n = points.len();
-    let i = (k as usize) % n;
-    let from = Vector3::from(points[i]);
-    let to = Vector3::from(points[(i + 1) % n]);
-    if u < spec.hold_s {
-        return (from, UnitQuaternion::identity());
-    }
-    let s = ((u - spec.hold_s) / spec.move_s).clamp(0.0, 1.0);
-    let ease = s * s * (3.0 - 2.0 * s);
-    let bump = (std::f64::consts::PI * s).sin();
-    let away = if n == 1 {
-        Vector3::new(0.10, 0.05, 0.15)
-    } else {
-        Vector3::new(0.0, 0.03, 0.10)
-    };
-    let p = from + (to - from) * ease + away * bump;
-    let turn = UnitQuaternion::from_euler_angles(0.3 * bump, -0.4 * bump, 0.2 * bump);
-    (p, turn)
-}
-
-/// `[rx, ry, rz]` degrees applied as Rz·Ry·Rx, as in lab offsets.
-pub fn euler_deg(d: [f64; 3]) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_euler_angles(d[0].to_radians(), d[1].to_radians(), d[2].to_radians())
 }
 
 #[cfg(test)]

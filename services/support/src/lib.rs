@@ -6,6 +6,8 @@
 //!   stamps and sends every sample;
 //! - [`cli`]: the standard options (`--bus`, `--device-id`, `--rate`, `--config`);
 //! - [`logging`]: tracing on stderr, text or JSON, iceoryx2's log routed in;
+//! - [`motion`]: trajectories and CSV scripts of simulated bodies, one
+//!   time base for every simulated device;
 //! - [`shutdown`]: clean stop on Ctrl-C and SIGTERM;
 //! - [`pace`]: a drift-free publish schedule and a rate limiter;
 //! - [`summary`]: the one line per second a process logs;
@@ -14,6 +16,7 @@
 pub mod cli;
 pub mod lab;
 pub mod logging;
+pub mod motion;
 pub mod pace;
 pub mod port;
 pub mod publish;
