@@ -76,6 +76,13 @@ pub fn run(data: &[u8]) {
                     panic!("a validated vrpn device is refused by its driver: {e}");
                 }
             }
+            DriverKind::Lighthouse => {
+                let o = c
+                    .lighthouse
+                    .as_ref()
+                    .expect("a validated lighthouse device has options");
+                assert_eq!(o.get_ref().problems(), Vec::<String>::new());
+            }
             DriverKind::Exec => assert!(c.command.is_some()),
         }
     }

@@ -19,6 +19,7 @@
 //! ```
 
 pub mod fastrak;
+pub mod lighthouse;
 pub mod marg;
 pub mod outputs;
 pub mod sim;
@@ -33,6 +34,7 @@ use toml::Spanned;
 use trackbus_schema::{BusName, Name, NameError};
 
 pub use fastrak::FastrakOptions;
+pub use lighthouse::LighthouseOptions;
 pub use marg::MargOptions;
 pub use outputs::{OutputsSection, UdpFormat, UdpOutOptions, VrpnLayout, VrpnServeOptions};
 pub use sim::{Offset, SimOptions, SimSensor, Trajectory};
@@ -271,6 +273,9 @@ pub enum DriverKind {
     Marg,
     /// `trackbus-vrpn`: any VRPN tracker server.
     Vrpn,
+    /// `trackbus-lighthouse`: Lighthouse sweeps from a timing board or a
+    /// simulated base station.
+    Lighthouse,
     /// A program of your own, given by `command`.
     Exec,
 }
@@ -283,6 +288,7 @@ impl DriverKind {
             Self::Fastrak => "fastrak",
             Self::Marg => "marg",
             Self::Vrpn => "vrpn",
+            Self::Lighthouse => "lighthouse",
             Self::Exec => "exec",
         }
     }
@@ -294,6 +300,7 @@ impl DriverKind {
             Self::Fastrak => Some("trackbus-fastrak"),
             Self::Marg => Some("trackbus-marg"),
             Self::Vrpn => Some("trackbus-vrpn"),
+            Self::Lighthouse => Some("trackbus-lighthouse"),
             Self::Exec => None,
         }
     }
@@ -332,6 +339,9 @@ pub struct DeviceConfig {
     /// Options of `driver = "vrpn"`.
     #[serde(default)]
     pub vrpn: Option<Spanned<VrpnOptions>>,
+    /// Options of `driver = "lighthouse"`.
+    #[serde(default)]
+    pub lighthouse: Option<Spanned<LighthouseOptions>>,
 }
 
 fn default_true() -> bool {
@@ -372,6 +382,9 @@ impl DeviceConfig {
         if let Some(s) = &self.vrpn {
             v.push((DriverKind::Vrpn, s.span()));
         }
+        if let Some(s) = &self.lighthouse {
+            v.push((DriverKind::Lighthouse, s.span()));
+        }
         v
     }
 
@@ -390,6 +403,12 @@ impl DeviceConfig {
             DriverKind::Vrpn => match &self.vrpn {
                 Some(o) => o.get_ref().problems(),
                 None => vec!["needs a [devices.<id>.vrpn] table with at least `tracker`".into()],
+            },
+            DriverKind::Lighthouse => match &self.lighthouse {
+                Some(o) => o.get_ref().problems(),
+                None => vec![
+                    "needs a [devices.<id>.lighthouse] table (source = \"sim\", or a serial `port` and the photodiode `layout`)".into(),
+                ],
             },
             DriverKind::Exec => {
                 if self.command.is_none() {
