@@ -24,6 +24,9 @@ pub enum DeviceState {
     Stale = 3,
     /// No driver process for the device is on the bus.
     Gone = 4,
+    /// In the lab file with `enabled = false`: nobody runs its driver, and
+    /// that is not a fault.
+    Disabled = 5,
 }
 
 impl DeviceState {
@@ -34,6 +37,7 @@ impl DeviceState {
             2 => Self::Streaming,
             3 => Self::Stale,
             4 => Self::Gone,
+            5 => Self::Disabled,
             _ => Self::Unknown,
         }
     }
@@ -46,6 +50,7 @@ impl DeviceState {
             Self::Streaming => "streaming",
             Self::Stale => "stale",
             Self::Gone => "gone",
+            Self::Disabled => "disabled",
         }
     }
 }
@@ -81,12 +86,16 @@ pub enum RejectReason {
     ForeignClock = 10,
     /// A sensor index outside `0..32`.
     BadSensor = 11,
+    /// A MARG sample the orientation filter skipped: not later than the
+    /// previous one, after a gap too long to integrate, without a gyroscope,
+    /// or with an absurd rate.
+    ImuSkipped = 12,
 }
 
 impl RejectReason {
     /// The reason for a wire value; unknown values read as `None`.
     pub fn from_u32(v: u32) -> Self {
-        const ALL: [RejectReason; 12] = [
+        const ALL: [RejectReason; 13] = [
             RejectReason::None,
             RejectReason::NonFinite,
             RejectReason::NotUnit,
@@ -99,6 +108,7 @@ impl RejectReason {
             RejectReason::BadOutput,
             RejectReason::ForeignClock,
             RejectReason::BadSensor,
+            RejectReason::ImuSkipped,
         ];
         ALL.get(v as usize).copied().unwrap_or(RejectReason::None)
     }
@@ -118,6 +128,7 @@ impl RejectReason {
             Self::BadOutput => "bad-output",
             Self::ForeignClock => "foreign-clock",
             Self::BadSensor => "bad-sensor",
+            Self::ImuSkipped => "imu-sample-skipped",
         }
     }
 }
@@ -202,12 +213,23 @@ pub struct TargetStatus {
     pub rate_hz: f32,
     /// [`TARGET_SENSOR_SILENT`], [`TARGET_UNREGISTERED`] bits.
     pub flags: u32,
+    /// Tracking system of the target's device (`system` in lab.toml, else
+    /// the device id): the frame its registration maps to display coordinates.
+    pub system: Name,
+    /// Times the target went stale and then fresh again since the fusion
+    /// service started (a lab's jitter: a healthy lab counts none).
+    pub flaps: u32,
+    /// Stale threshold in force, µs (the two-period rule, the floor and the
+    /// hysteresis after a flap applied).
+    pub stale_after_us: u32,
+    /// Room for later fields; zero.
+    pub reserved: [u32; 6],
 }
 
 /// Snapshot of the whole bus.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("trackbus::BusStatus/v2")]
+#[type_name("trackbus::BusStatus/v3")]
 pub struct BusStatus {
     /// When the snapshot was taken.
     pub t_nanos: u64,
@@ -276,9 +298,9 @@ impl BusStatus {
 }
 
 const _: () = assert!(core::mem::size_of::<DeviceStatus>() == 128);
-const _: () = assert!(core::mem::size_of::<TargetStatus>() == 64);
+const _: () = assert!(core::mem::size_of::<TargetStatus>() == 128);
 const _: () =
-    assert!(core::mem::size_of::<BusStatus>() == 72 + 128 * MAX_DEVICES + 64 * MAX_TARGETS);
+    assert!(core::mem::size_of::<BusStatus>() == 72 + 128 * MAX_DEVICES + 128 * MAX_TARGETS);
 
 #[cfg(test)]
 mod tests {
@@ -300,6 +322,7 @@ mod tests {
             DeviceState::Streaming,
             DeviceState::Stale,
             DeviceState::Gone,
+            DeviceState::Disabled,
         ] {
             assert_eq!(DeviceState::from_u32(st as u32), st);
         }

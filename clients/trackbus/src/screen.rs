@@ -4,8 +4,8 @@ use std::collections::BTreeMap;
 use std::fmt::Write;
 
 use trackbus_schema::{
-    BusStatus, Contributors, DeviceState, PoseState, RejectReason, TARGET_SENSOR_SILENT,
-    TARGET_UNREGISTERED, now_nanos,
+    BusStatus, Contributors, DeviceState, DeviceStatus, PoseState, RejectReason,
+    TARGET_SENSOR_SILENT, TARGET_UNREGISTERED, now_nanos,
 };
 
 use crate::monitor::TargetWindow;
@@ -37,6 +37,78 @@ fn wait_name(code: u32) -> &'static str {
     }
 }
 
+/// A text table whose columns that read `-` in every row are left out (a
+/// one-shot `status` has no pose stream: its latency columns would be
+/// dashes only).
+struct Table {
+    headers: Vec<(&'static str, bool)>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Table {
+    /// Columns: name and right-aligned.
+    fn new(headers: &[(&'static str, bool)]) -> Self {
+        Self {
+            headers: headers.to_vec(),
+            rows: Vec::new(),
+        }
+    }
+
+    fn row(&mut self, cells: Vec<String>) {
+        self.rows.push(cells);
+    }
+
+    fn render(&self, out: &mut String) {
+        let n = self.headers.len();
+        let keep: Vec<bool> = (0..n)
+            .map(|c| self.rows.is_empty() || self.rows.iter().any(|r| r[c] != "-"))
+            .collect();
+        let width: Vec<usize> = (0..n)
+            .map(|c| {
+                self.rows
+                    .iter()
+                    .map(|r| r[c].chars().count())
+                    .chain([self.headers[c].0.len()])
+                    .max()
+                    .unwrap_or(0)
+            })
+            .collect();
+        let line = |cells: Vec<&str>| {
+            let mut l = String::new();
+            for (c, cell) in cells.into_iter().enumerate() {
+                if !keep[c] {
+                    continue;
+                }
+                if !l.is_empty() {
+                    l.push_str("  ");
+                }
+                let pad = width[c].saturating_sub(cell.chars().count());
+                if self.headers[c].1 {
+                    l.push_str(&" ".repeat(pad));
+                    l.push_str(cell);
+                } else {
+                    l.push_str(cell);
+                    l.push_str(&" ".repeat(pad));
+                }
+            }
+            l.trim_end().to_owned()
+        };
+        let _ = writeln!(out, "{}", line(self.headers.iter().map(|h| h.0).collect()));
+        for r in &self.rows {
+            let _ = writeln!(out, "{}", line(r.iter().map(String::as_str).collect()));
+        }
+    }
+}
+
+/// A device's measured rate per sensor and its sensor count: the fusion
+/// service counts the samples of all its sensors, the lab and the driver
+/// give the rate of one (a Fastrak with two stations at 120 Hz sends 240
+/// samples a second).
+pub fn rate_per_sensor(d: &DeviceStatus) -> (f32, u32) {
+    let sensors = d.sensors.count_ones().max(1);
+    (d.rate_hz / sensors as f32, sensors)
+}
+
 /// The devices and targets tables of a status snapshot, with pose latency
 /// when a stream reader is running.
 pub fn render_status(
@@ -64,20 +136,18 @@ pub fn render_status(
         fmt_nanos(now.saturating_sub(s.t_nanos)),
     );
     let _ = writeln!(out);
-    let _ = writeln!(
-        out,
-        "{:<16} {:<8} {:>7} {:<10} {:>11} {:>9} {:>8} {:>8} {:>8} {:>9}",
-        "DEVICE",
-        "DRIVER",
-        "PID",
-        "STATE",
-        "RATE Hz",
-        "SEQ",
-        "DROPPED",
-        "REJECTED",
-        "RESTARTS",
-        "BUS p50"
-    );
+    let mut devices = Table::new(&[
+        ("DEVICE", false),
+        ("DRIVER", false),
+        ("PID", true),
+        ("STATE", false),
+        ("RATE Hz/sensor", true),
+        ("SEQ", true),
+        ("DROPPED", true),
+        ("REJECTED", true),
+        ("RESTARTS", true),
+        ("BUS p50", true),
+    ]);
     for d in s.devices() {
         let name = d.device.as_str();
         let proc = procs.iter().find(|p| p.key == name);
@@ -85,43 +155,51 @@ pub fn render_status(
             (DeviceState::Gone, Some(p)) if p.pid.is_none() => p.state.clone(),
             (st, _) => st.as_str().to_owned(),
         };
-        let _ = writeln!(
-            out,
-            "{:<16} {:<8} {:>7} {:<10} {:>11} {:>9} {:>8} {:>8} {:>8} {:>9}",
-            name,
+        let (rate, sensors) = rate_per_sensor(d);
+        let rate = if d.state() == DeviceState::Disabled {
+            "-".to_owned()
+        } else if sensors > 1 {
+            format!("{rate:.0}/{:.0} ×{sensors}", d.expected_rate_hz)
+        } else {
+            format!("{rate:.0}/{:.0}", d.expected_rate_hz)
+        };
+        devices.row(vec![
+            name.to_owned(),
             proc.map(|p| p.kind.as_str())
-                .unwrap_or(if d.configured == 0 { "(extra)" } else { "-" }),
+                .unwrap_or(if d.configured == 0 { "(extra)" } else { "-" })
+                .to_owned(),
             if d.driver_pid > 0 {
                 d.driver_pid.to_string()
             } else {
                 "-".into()
             },
             state,
-            format!("{:.0}/{:.0}", d.rate_hz, d.expected_rate_hz),
-            d.last_seq,
-            d.dropped,
-            d.rejected,
-            d.restarts,
+            rate,
+            d.last_seq.to_string(),
+            d.dropped.to_string(),
+            d.rejected.to_string(),
+            d.restarts.to_string(),
             if d.bus_p50_nanos > 0 {
                 fmt_nanos(d.bus_p50_nanos)
             } else {
                 "-".into()
             },
-        );
+        ]);
     }
+    devices.render(&mut out);
     let _ = writeln!(out);
-    let _ = writeln!(
-        out,
-        "{:<12} {:<7} {:>9} {:>7}  {:<26} {:<14} {:>21} {:>21}",
-        "TARGET",
-        "STATE",
-        "AGE",
-        "RATE",
-        "POSITION m (display)",
-        "SOURCES",
-        "e2e p50 / p99",
-        "to fusion out p50/p99"
-    );
+    let mut targets = Table::new(&[
+        ("TARGET", false),
+        ("STATE", false),
+        ("AGE", true),
+        ("RATE", true),
+        ("FLAPS", true),
+        ("SYSTEM", false),
+        ("POSITION m (display)", false),
+        ("SOURCES", false),
+        ("e2e p50 / p99", true),
+        ("to fusion out p50/p99", true),
+    ]);
     for t in s.targets() {
         let name = t.target.as_str();
         let w = windows.and_then(|m| m.get(name));
@@ -132,49 +210,52 @@ pub fn render_status(
         } else {
             "-".into()
         };
+        let pair = |p: &crate::stats::Percentiles| {
+            if p.n > 0 {
+                format!("{} / {}", fmt_nanos(p.p50), fmt_nanos(p.p99))
+            } else {
+                "-".into()
+            }
+        };
         let (pos, e2e, fus) = match w {
             Some(w) => {
                 let st = w.stats();
                 (
-                    format!(
-                        "{:+.3} {:+.3} {:+.3}",
-                        w.position[0], w.position[1], w.position[2]
-                    ),
-                    if st.end_to_end.n > 0 {
+                    if w.poses > 0 {
                         format!(
-                            "{} / {}",
-                            fmt_nanos(st.end_to_end.p50),
-                            fmt_nanos(st.end_to_end.p99)
+                            "{:+.3} {:+.3} {:+.3}",
+                            w.position[0], w.position[1], w.position[2]
                         )
                     } else {
                         "-".into()
                     },
-                    if st.to_fusion_out.n > 0 {
-                        format!(
-                            "{} / {}",
-                            fmt_nanos(st.to_fusion_out.p50),
-                            fmt_nanos(st.to_fusion_out.p99)
-                        )
-                    } else {
-                        "-".into()
-                    },
+                    pair(&st.end_to_end),
+                    pair(&st.to_fusion_out),
                 )
             }
             None => ("-".into(), "-".into(), "-".into()),
         };
-        let _ = writeln!(
-            out,
-            "{:<12} {:<7} {:>9} {:>7}  {:<26} {:<14} {:>21} {:>21}",
-            name,
-            PoseState::from_u32(t.state).as_str(),
+        let unregistered = t.flags & TARGET_UNREGISTERED != 0;
+        let system = match (t.system.as_str(), unregistered) {
+            ("", true) => "UNREGISTERED".to_owned(),
+            ("", false) => "-".to_owned(),
+            (sys, true) => format!("{sys} UNREGISTERED"),
+            (sys, false) => sys.to_owned(),
+        };
+        targets.row(vec![
+            name.to_owned(),
+            PoseState::from_u32(t.state).as_str().to_owned(),
             age,
             format!("{:.0}", t.rate_hz),
+            t.flaps.to_string(),
+            system,
             pos,
             Contributors(t.contributors).describe(),
             e2e,
             fus,
-        );
+        ]);
     }
+    targets.render(&mut out);
     let notes = status_notes(s);
     if !notes.is_empty() {
         let _ = writeln!(out);
@@ -183,6 +264,22 @@ pub fn render_status(
         }
     }
     out
+}
+
+/// The tracking systems with no registration and the targets that publish
+/// their raw coordinates as display coordinates, system by system.
+pub fn unregistered_systems(s: &BusStatus) -> Vec<(String, Vec<String>)> {
+    let mut by_system: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for t in s.targets() {
+        if t.flags & TARGET_UNREGISTERED != 0 {
+            let sys = match t.system.as_str() {
+                "" => "(unknown system)".to_owned(),
+                s => s.to_owned(),
+            };
+            by_system.entry(sys).or_default().push(t.target.to_string());
+        }
+    }
+    by_system.into_iter().collect()
 }
 
 /// What the fusion service refused or could not place, and targets that
@@ -219,12 +316,17 @@ pub fn status_notes(s: &BusStatus) -> Vec<String> {
                 t.target
             ));
         }
-        if t.flags & TARGET_UNREGISTERED != 0 {
-            notes.push(format!(
-                "target {}: unregistered — its tracking system has no registration, raw tracker coordinates are published (run `trackbus register`)",
-                t.target
-            ));
-        }
+    }
+    for (system, targets) in unregistered_systems(s) {
+        notes.push(format!(
+            "system {system} is UNREGISTERED: no registration maps it to display coordinates, so {} {} its raw tracker coordinates as display coordinates (run `trackbus register`)",
+            if targets.len() == 1 { "target" } else { "targets" },
+            if targets.len() == 1 {
+                format!("{} publishes", targets[0])
+            } else {
+                format!("{} publish", targets.join(", "))
+            }
+        ));
     }
     notes
 }
@@ -249,11 +351,161 @@ pub fn render_procs(procs: &[ProcRow]) -> String {
                 String::new()
             }
         );
-        if let Some(problem) = &p.problem {
-            let short: String = problem.chars().take(110).collect();
-            let _ = write!(out, "  last: {short}");
-        }
         let _ = writeln!(out);
+        if let Some(problem) = &p.problem {
+            // In full: the reason a driver cannot connect is often long.
+            let options = textwrap::Options::new(100)
+                .initial_indent("    ")
+                .subsequent_indent("      ");
+            for l in textwrap::wrap(&format!("last: {problem}"), options) {
+                let _ = writeln!(out, "{l}");
+            }
+        }
     }
     out
+}
+
+/// `1 device`, `3 devices`.
+pub fn plural(n: usize, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trackbus_schema::{Name, TargetStatus};
+
+    fn snapshot() -> BusStatus {
+        let mut s = BusStatus::empty();
+        s.t_nanos = now_nanos();
+        s.device_count = 3;
+        s.devices[0] = DeviceStatus {
+            device: Name::new("fastrak").unwrap(),
+            state: DeviceState::Streaming as u32,
+            rate_hz: 240.0,
+            expected_rate_hz: 120.0,
+            sensors: 0b11,
+            configured: 1,
+            ..DeviceStatus::default()
+        };
+        s.devices[1] = DeviceStatus {
+            device: Name::new("spare").unwrap(),
+            state: DeviceState::Disabled as u32,
+            expected_rate_hz: 10.0,
+            configured: 1,
+            ..DeviceStatus::default()
+        };
+        s.devices[2] = DeviceStatus {
+            device: Name::new("wand-dev").unwrap(),
+            state: DeviceState::Streaming as u32,
+            rate_hz: 90.0,
+            expected_rate_hz: 90.0,
+            sensors: 1,
+            configured: 1,
+            ..DeviceStatus::default()
+        };
+        s.target_count = 3;
+        for (i, (name, sys, flags)) in [
+            ("head", "magnetic", TARGET_UNREGISTERED),
+            ("hand", "magnetic", TARGET_UNREGISTERED),
+            ("wand", "optical", 0),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            s.targets[i] = TargetStatus {
+                target: Name::new(name).unwrap(),
+                state: PoseState::Ok as u32,
+                system: Name::new(sys).unwrap(),
+                flags,
+                flaps: i as u32,
+                ..TargetStatus::default()
+            };
+        }
+        s
+    }
+
+    fn row<'a>(screen: &'a str, first: &str) -> &'a str {
+        screen
+            .lines()
+            .find(|l| l.split_whitespace().next() == Some(first))
+            .unwrap_or_else(|| panic!("no row {first} in\n{screen}"))
+    }
+
+    #[test]
+    fn disabled_devices_read_disabled_and_rates_are_per_sensor() {
+        let screen = render_status(Some(&snapshot()), &[], None);
+        let spare = row(&screen, "spare");
+        assert!(spare.contains("disabled"), "{spare}");
+        assert!(
+            !spare.contains("gone") && !spare.contains("0/10"),
+            "{spare}"
+        );
+        let fastrak = row(&screen, "fastrak");
+        assert!(fastrak.contains("120/120 ×2"), "{fastrak}");
+        assert!(!fastrak.contains("240"), "{fastrak}");
+        assert!(row(&screen, "wand-dev").contains("90/90"));
+    }
+
+    #[test]
+    fn unregistered_systems_are_named_on_the_screen() {
+        let screen = render_status(Some(&snapshot()), &[], None);
+        assert!(
+            row(&screen, "head").contains("magnetic UNREGISTERED"),
+            "{screen}"
+        );
+        let wand = row(&screen, "wand");
+        assert!(
+            wand.contains("optical") && !wand.contains("UNREGISTERED"),
+            "{wand}"
+        );
+        let note = screen
+            .lines()
+            .find(|l| l.starts_with("! system magnetic is UNREGISTERED"))
+            .unwrap_or_else(|| panic!("{screen}"));
+        assert!(note.contains("targets head, hand publish"), "{note}");
+        assert!(!screen.contains("system optical is"), "{screen}");
+    }
+
+    #[test]
+    fn columns_that_are_dashes_only_are_left_out_and_flaps_shown() {
+        let screen = render_status(Some(&snapshot()), &[], None);
+        // No pose stream (one-shot status): no position or latency columns.
+        assert!(!screen.contains("POSITION"), "{screen}");
+        assert!(!screen.contains("e2e p50"), "{screen}");
+        assert!(!screen.contains("BUS p50"), "{screen}");
+        assert!(screen.contains("FLAPS"), "{screen}");
+        let wand = row(&screen, "wand");
+        assert!(wand.split_whitespace().any(|w| w == "2"), "{wand}");
+        // With a stream reader the position appears.
+        let mut w = BTreeMap::new();
+        let mut wand = TargetWindow::default();
+        wand.poses = 1;
+        wand.position = [0.1, 0.2, 0.3];
+        w.insert("wand".to_owned(), wand);
+        let screen = render_status(Some(&snapshot()), &[], Some(&w));
+        assert!(
+            screen.contains("POSITION") && screen.contains("+0.100 +0.200 +0.300"),
+            "{screen}"
+        );
+    }
+
+    #[test]
+    fn a_process_problem_is_shown_in_full() {
+        let long = format!(
+            "cannot connect: {}",
+            "the tracker name is wrong ".repeat(10)
+        );
+        let rows = [ProcRow {
+            key: "vrpn".into(),
+            kind: "vrpn".into(),
+            state: "running".into(),
+            pid: Some(1),
+            restarts: 0,
+            problem: Some(format!("WARN {long} END")),
+        }];
+        let out = render_procs(&rows);
+        assert!(out.contains("END"), "{out}");
+        assert!(out.lines().all(|l| l.chars().count() <= 100), "{out}");
+    }
 }

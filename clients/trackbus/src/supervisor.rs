@@ -2,7 +2,6 @@
 
 use std::collections::VecDeque;
 use std::ffi::OsString;
-use std::fs::File;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -10,7 +9,33 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use file_rotate::compression::Compression;
+use file_rotate::suffix::AppendCount;
+use file_rotate::{ContentLimit, FileRotate};
 use trackbus_support::lab::{RestartPolicy, RestartSection};
+
+/// How a supervised process's log file is rotated: when it passes
+/// `max_bytes` it becomes `<key>.log.1` (the older ones move up), and only
+/// `keep` old files are kept. A process that logs forever fills at most
+/// `(keep + 1) × max_bytes` of the runtime directory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LogRotation {
+    /// Size after which the file is rotated (at the end of a line).
+    pub max_bytes: usize,
+    /// Rotated files kept.
+    pub keep: usize,
+}
+
+impl Default for LogRotation {
+    fn default() -> Self {
+        Self {
+            max_bytes: 4 << 20,
+            keep: 3,
+        }
+    }
+}
+
+type LogFile = FileRotate<AppendCount>;
 
 /// How to run one process of the lab.
 #[derive(Debug, Clone, PartialEq)]
@@ -71,6 +96,8 @@ pub struct Proc {
     pub log_path: PathBuf,
     /// The last warning or error it logged.
     pub tail: Arc<Mutex<LogTail>>,
+    /// How its log is rotated.
+    pub rotation: LogRotation,
 }
 
 /// How an exit status reads.
@@ -109,6 +136,7 @@ impl Proc {
             started: None,
             log_path,
             tail: Arc::new(Mutex::new(LogTail::default())),
+            rotation: LogRotation::default(),
         }
     }
 
@@ -123,21 +151,26 @@ impl Proc {
     /// Starts the process; its stderr goes to its log file (and the last
     /// warning is kept for the screen).
     pub fn start(&mut self) -> std::io::Result<()> {
-        let mut log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.log_path)?;
-        let _ = writeln!(
-            log,
-            "{{\"launcher\":\"starting {} {}\"}}",
-            self.spec.program.display(),
-            self.spec
+        let mut log: LogFile = FileRotate::new(
+            &self.log_path,
+            AppendCount::new(self.rotation.keep.max(1)),
+            ContentLimit::BytesSurpassed(self.rotation.max_bytes.max(1)),
+            Compression::None,
+            None,
+        );
+        // One JSON object like the processes' own lines: a path may hold
+        // quotes and backslashes.
+        let line = serde_json::json!({
+            "launcher": "starting",
+            "program": self.spec.program.to_string_lossy(),
+            "args": self
+                .spec
                 .args
                 .iter()
-                .map(|a| a.to_string_lossy().into_owned())
-                .collect::<Vec<_>>()
-                .join(" ")
-        );
+                .map(|a| a.to_string_lossy())
+                .collect::<Vec<_>>(),
+        });
+        let _ = writeln!(log, "{line}");
         let mut command = Command::new(&self.spec.program);
         command
             .args(&self.spec.args)
@@ -296,11 +329,12 @@ impl Proc {
 
 /// Copies a child's stderr into its log file, remembering the last warning
 /// or error (JSON lines from trackbus processes, plain text otherwise).
-fn copy_log(stderr: std::process::ChildStderr, mut log: File, tail: Arc<Mutex<LogTail>>) {
+fn copy_log(stderr: std::process::ChildStderr, mut log: LogFile, tail: Arc<Mutex<LogTail>>) {
     let reader = BufReader::new(stderr);
     for line in reader.lines() {
         let Ok(line) = line else { break };
-        let _ = writeln!(log, "{line}");
+        // One write per line: the file is rotated only between lines.
+        let _ = log.write_all(format!("{line}\n").as_bytes());
         let problem = match serde_json::from_str::<serde_json::Value>(&line) {
             Ok(v) => {
                 let level = v.get("level").and_then(|l| l.as_str()).unwrap_or("");
@@ -327,27 +361,54 @@ fn copy_log(stderr: std::process::ChildStderr, mut log: File, tail: Arc<Mutex<Lo
 }
 
 /// Finds a trackbus binary: next to this executable first (a cargo build
-/// puts them all in one directory), then on PATH.
+/// puts them all in one directory), then on PATH (`which`: only files this
+/// user may execute).
 pub fn find_binary(name: &str) -> Result<PathBuf, String> {
-    if let Ok(exe) = std::env::current_exe()
-        && let Some(dir) = exe.parent()
+    let beside = std::env::current_exe()
+        .ok()
+        .and_then(|exe| exe.parent().map(Path::to_owned));
+    if let Some(dir) = beside
+        && let Ok(p) = which::which_in(name, Some(&dir), &dir)
     {
-        let candidate = dir.join(name);
-        if candidate.is_file() {
-            return Ok(candidate);
-        }
+        return Ok(p);
     }
-    if let Some(path) = std::env::var_os("PATH") {
-        for dir in std::env::split_paths(&path) {
-            let candidate = dir.join(name);
-            if candidate.is_file() {
-                return Ok(candidate);
+    which::which(name).map_err(|_| {
+        format!(
+            "cannot find the program {name:?} next to trackbus or on PATH; build every binary with `cargo build --workspace --bins`"
+        )
+    })
+}
+
+/// Finds the program of an `exec` device: a bare name on PATH, a path with
+/// a directory relative to the lab file's directory (`base`). It must be
+/// an executable file.
+pub fn find_command(command: &Path, base: &Path) -> Result<PathBuf, String> {
+    if command.components().count() > 1 {
+        let p = if command.is_absolute() {
+            command.to_owned()
+        } else {
+            base.join(command)
+        };
+        // `which` with a path checks that it is an executable file.
+        which::which(&p).map_err(|_| {
+            if p.is_file() {
+                format!("{} is not executable (chmod +x it)", p.display())
+            } else {
+                format!(
+                    "{} does not exist (the command {:?} is resolved relative to the lab file's directory)",
+                    p.display(),
+                    command.display().to_string()
+                )
             }
-        }
+        })
+    } else {
+        which::which(command).map_err(|_| {
+            format!(
+                "cannot find the program {:?} on PATH",
+                command.display().to_string()
+            )
+        })
     }
-    Err(format!(
-        "cannot find the program {name:?} next to trackbus or on PATH; build every binary with `cargo build --workspace --bins`"
-    ))
 }
 
 #[cfg(test)]
@@ -392,6 +453,99 @@ mod tests {
             std::thread::sleep(Duration::from_millis(5));
         }
         msgs
+    }
+
+    #[test]
+    fn the_launcher_line_is_json_whatever_the_path_holds() {
+        let dir = std::env::temp_dir().join(format!("tb-json-{}", std::process::id()));
+        let odd = dir.join("a \"quoted\" \\ dir");
+        std::fs::create_dir_all(&odd).unwrap();
+        let program = odd.join("tr\"ue");
+        std::os::unix::fs::symlink(which::which("true").unwrap(), &program).unwrap();
+        let mut p = Proc::new(
+            spec(program.to_str().unwrap(), &["x\"y", "back\\slash"]),
+            &dir,
+        );
+        p.start().unwrap();
+        wait_for(&mut p, &policy(0), |s| !matches!(s, ProcState::Running(_)));
+        let log = std::fs::read_to_string(&p.log_path).unwrap();
+        let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+        assert_eq!(first["launcher"], "starting");
+        assert_eq!(first["program"], program.to_str().unwrap());
+        assert_eq!(first["args"], serde_json::json!(["x\"y", "back\\slash"]));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_process_that_logs_forever_has_its_log_rotated_and_old_files_dropped() {
+        let dir = std::env::temp_dir().join(format!("tb-rot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut p = Proc::new(
+            spec(
+                "sh",
+                &[
+                    "-c",
+                    "i=0; while [ $i -lt 400 ]; do i=$((i+1)); echo line-$i-of-a-chatty-driver >&2; done",
+                ],
+            ),
+            &dir,
+        );
+        p.rotation = LogRotation {
+            max_bytes: 1000,
+            keep: 2,
+        };
+        p.start().unwrap();
+        wait_for(&mut p, &policy(0), |s| !matches!(s, ProcState::Running(_)));
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let current = || std::fs::read_to_string(&p.log_path).unwrap_or_default();
+        while !current().contains("line-400-") && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["t.log", "t.log.1", "t.log.2"]);
+        for n in &names {
+            let text = std::fs::read_to_string(dir.join(n)).unwrap();
+            // Rotated only after a whole line, never far past the limit.
+            assert!(text.len() < 1000 + 64, "{n}: {} bytes", text.len());
+            assert!(text.ends_with('\n'), "{n} ends mid-line");
+        }
+        // The newest lines are in the current file, the oldest are gone.
+        assert!(current().contains("line-400-of"));
+        let all: String = names
+            .iter()
+            .map(|n| std::fs::read_to_string(dir.join(n)).unwrap())
+            .collect();
+        assert!(!all.contains("line-1-of"), "the oldest lines were kept");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn exec_commands_are_found_relative_to_the_lab_and_must_be_executable() {
+        let dir = std::env::temp_dir().join(format!("tb-find-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let e = find_command(Path::new("./nope"), &dir).unwrap_err();
+        assert!(
+            e.contains(&dir.join("./nope").display().to_string()) && e.contains("does not exist"),
+            "{e}"
+        );
+        let script = dir.join("drv.sh");
+        std::fs::write(&script, "#!/bin/sh\n").unwrap();
+        let e = find_command(Path::new("./drv.sh"), &dir).unwrap_err();
+        assert!(e.contains("not executable"), "{e}");
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let found = find_command(Path::new("./drv.sh"), &dir).unwrap();
+        assert_eq!(
+            found.canonicalize().unwrap(),
+            script.canonicalize().unwrap()
+        );
+        assert!(find_command(Path::new("sh"), &dir).is_ok());
+        assert!(find_command(Path::new("no-such-program-tb"), &dir).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -119,6 +119,9 @@ pub struct DeviceEntry {
     latency_next: usize,
     /// Smoothed inter-arrival time, ns, for devices that announce no period.
     measured_period_nanos: f64,
+    /// In the lab with `enabled = false`: reported as disabled, not gone,
+    /// while no driver streams for it.
+    pub disabled: bool,
 }
 
 impl DeviceEntry {
@@ -152,6 +155,7 @@ impl DeviceEntry {
             latency_len: 0,
             latency_next: 0,
             measured_period_nanos: 0.0,
+            disabled: false,
         }
     }
 
@@ -222,6 +226,7 @@ impl DeviceEntry {
             || now.saturating_sub(self.t_last_nanos) > 2 * self.period_nanos();
         match (self.node_alive, self.t_last_nanos > 0, silent) {
             (_, true, false) => DeviceState::Streaming,
+            _ if self.disabled => DeviceState::Disabled,
             (true, false, _) => DeviceState::Starting,
             (true, true, true) => DeviceState::Stale,
             (false, _, _) => DeviceState::Gone,
@@ -290,6 +295,15 @@ impl DeviceTable {
                 .map(|(id, system, period)| DeviceEntry::new(id, true, system, period))
                 .collect(),
             ..Self::default()
+        }
+    }
+
+    /// Marks the lab devices with `enabled = false`.
+    pub fn mark_disabled<'a>(&mut self, ids: impl IntoIterator<Item = &'a Name>) {
+        for id in ids {
+            if let Some(i) = self.index_of(id) {
+                self.entries[i].disabled = true;
+            }
         }
     }
 

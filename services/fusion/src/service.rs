@@ -20,7 +20,7 @@ use iceoryx2::service::port_factory::PortFactory;
 use nalgebra::{Isometry3, Similarity3};
 use trackbus_schema::{
     BusName, BusStatus, ClockDomain, Contributors, InvalidMeasurement, MAX_DEVICES, MAX_TARGETS,
-    Measurement, Name, Pose, PoseHeader, PoseState, RawHeader, RawSample, RejectReason,
+    Marg, Measurement, Name, Pose, PoseHeader, PoseState, RawHeader, RawSample, RejectReason,
     TARGET_SENSOR_SILENT, TARGET_UNREGISTERED, explain, now_nanos,
 };
 use trackbus_support::lab::{Lab, WaitStrategy};
@@ -125,6 +125,9 @@ pub struct Fusion<S: Service> {
     poses: Vec<PoseOut<S>>,
     /// Per target: its latest-value slot (issue 13).
     slots: Vec<crate::slot::SlotOut<S>>,
+    /// Per target with a smoothing filter: its poses before the filter,
+    /// on `<bus>/v1/pose/<target>/unfiltered`.
+    unfiltered: Vec<Option<PoseOut<S>>>,
     stream: PoseOut<S>,
     status: Publisher<S, BusStatus, ()>,
     next_status: u64,
@@ -284,7 +287,18 @@ impl<S: Service> Fusion<S> {
 
         let mut poses = Vec::with_capacity(lab.targets.len());
         let mut slots = Vec::with_capacity(lab.targets.len());
+        let mut unfiltered = Vec::with_capacity(lab.targets.len());
         for t in &lab.targets {
+            unfiltered.push(match t.config.filter {
+                Some(_) => Some(Self::pose_out(
+                    &node,
+                    &bus.unfiltered_pose_service(&t.name)?,
+                    readers,
+                    1,
+                    1,
+                )?),
+                None => None,
+            });
             // Before the pose service: a reader that finds the pose service
             // finds the slot too.
             slots.push(crate::slot::SlotOut::create(
@@ -345,13 +359,19 @@ impl<S: Service> Fusion<S> {
                 detail: format!("{e:?}"),
             })?;
 
-        let devices = DeviceTable::new(lab.devices.iter().map(|d| {
+        let mut devices = DeviceTable::new(lab.devices.iter().map(|d| {
             (
                 d.id,
                 d.config.system_or(d.id.as_str()).to_owned(),
                 d.period_nanos(),
             )
         }));
+        devices.mark_disabled(
+            lab.devices
+                .iter()
+                .filter(|d| !d.config.enabled)
+                .map(|d| &d.id),
+        );
         let targets: Vec<TargetState> = lab
             .targets
             .iter()
@@ -365,7 +385,13 @@ impl<S: Service> Fusion<S> {
                     stale_after_periods: t.config.stale_after_periods,
                     lost_after_nanos: t.config.lost_after_ms * 1_000_000,
                     velocity_smoothing: t.config.velocity_smoothing,
+                    madgwick: t.config.madgwick.unwrap_or_default(),
+                    filter: t.config.filter,
                 })
+                .with_stale_policy(
+                    lab.fusion.stale_floor_ms.saturating_mul(1_000_000),
+                    lab.fusion.stale_hysteresis_ms.saturating_mul(1_000_000),
+                )
             })
             .collect();
         let limits = Limits::of(&lab.fusion);
@@ -385,6 +411,7 @@ impl<S: Service> Fusion<S> {
             raw_listener,
             poses,
             slots,
+            unfiltered,
             stream,
             status,
             next_status: now,
@@ -733,7 +760,7 @@ impl<S: Service> Fusion<S> {
         if admission != Admission::Use {
             return;
         }
-        let reading = match validate(h, s, t_in, &self.limits) {
+        let input = match validate(h, s, t_in, &self.limits) {
             Ok(Some(r)) => r,
             Ok(None) => return,
             Err((why, detail)) => {
@@ -747,6 +774,28 @@ impl<S: Service> Fusion<S> {
             if spec.device != idx || spec.sensor != s.sensor {
                 continue;
             }
+            let reading = match &input {
+                Input::Reading(r) => *r,
+                // The target's own Madgwick filter, in t_sample order.
+                Input::Marg(m) => match self.targets[ti].marg_reading(sample_time(h), m) {
+                    Ok(r) => r,
+                    Err(crate::inertial::InertialSkip::Filter(
+                        trackbus_filters::Skip::NonFinite,
+                    )) => {
+                        self.devices.reject(idx, RejectReason::NonFinite, || {
+                            "a MARG sample holds a non-finite number".to_owned()
+                        });
+                        continue;
+                    }
+                    Err(why) => {
+                        let target = self.targets[ti].spec.name;
+                        self.devices.reject(idx, RejectReason::ImuSkipped, || {
+                            format!("target {target}: {why}")
+                        });
+                        continue;
+                    }
+                },
+            };
             match self.targets[ti].update(
                 &reading,
                 h,
@@ -757,7 +806,12 @@ impl<S: Service> Fusion<S> {
                 self.session,
                 self.limits.workspace_m,
             ) {
-                Ok((header, pose)) => self.publish(ti, header, &pose, true),
+                Ok((header, pose)) => {
+                    self.publish(ti, header, &pose, true);
+                    if let Some((h, p)) = self.targets[ti].take_unfiltered() {
+                        self.publish_unfiltered(ti, h, &p);
+                    }
+                }
                 Err(bad) => {
                     let target = self.targets[ti].spec.name;
                     self.devices.reject(idx, RejectReason::BadOutput, || {
@@ -765,6 +819,25 @@ impl<S: Service> Fusion<S> {
                     });
                 }
             }
+        }
+    }
+
+    /// A filtered target's pose before its filter, on its unfiltered
+    /// service (latest value, with a wake-up).
+    fn publish_unfiltered(&mut self, ti: usize, mut header: PoseHeader, pose: &Pose) {
+        let Some(out) = self.unfiltered.get(ti).and_then(Option::as_ref) else {
+            return;
+        };
+        if !publishable(pose, self.limits.workspace_m) {
+            self.window.unpublishable += 1;
+            return;
+        }
+        header.t_fusion_out_nanos = now_nanos();
+        if let Ok(chunk) = out.publisher.loan_uninit() {
+            let mut chunk = chunk.write_payload(*pose);
+            *chunk.user_header_mut() = header;
+            let _ = chunk.send();
+            let _ = out.notifier.notify();
         }
     }
 
@@ -898,6 +971,9 @@ impl<S: Service> Fusion<S> {
         }
         for (i, t) in self.targets.iter().take(MAX_TARGETS).enumerate() {
             s.targets[i] = t.status();
+            if let Some(dev) = self.devices.entries().get(t.spec.device) {
+                s.targets[i].system = Name::new(&dev.system).unwrap_or_default();
+            }
             if self.unregistered[i] {
                 s.targets[i].flags |= TARGET_UNREGISTERED;
             }
@@ -997,15 +1073,34 @@ fn publishable(pose: &Pose, workspace_m: f64) -> bool {
         && norm2.sqrt() <= workspace_m
 }
 
+/// `t_sample`, or `t_read` for a driver that sets none.
+fn sample_time(h: &RawHeader) -> u64 {
+    if h.t_sample_nanos > 0 {
+        h.t_sample_nanos
+    } else {
+        h.t_read_nanos
+    }
+}
+
+/// What a validated raw sample gives a target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Input {
+    /// A pose, position or orientation reading.
+    Reading(Reading),
+    /// A MARG IMU reading, for the target's orientation filter (its numbers
+    /// are checked there, per valid part).
+    Marg(Marg),
+}
+
 /// Checks a raw sample arriving at fusion-clock `now`: `Ok(Some)` a usable
-/// reading, `Ok(None)` a kind that feeds no target yet, `Err` a refused
+/// input, `Ok(None)` a kind that feeds no target yet, `Err` a refused
 /// sample with the reason and a sentence for the log.
 pub fn validate(
     h: &RawHeader,
     s: &RawSample,
     now: u64,
     limits: &Limits,
-) -> Result<Option<Reading>, (RejectReason, String)> {
+) -> Result<Option<Input>, (RejectReason, String)> {
     if h.clock != ClockDomain::LOCAL.0 {
         return Err((
             RejectReason::ForeignClock,
@@ -1071,7 +1166,8 @@ pub fn validate(
     let m = s
         .measurement()
         .map_err(|e| (RejectReason::UnknownKind, e.to_string()))?;
-    Ok(Some(match m {
+    Ok(Some(Input::Reading(match m {
+        Measurement::Marg(m) => return Ok(Some(Input::Marg(m))),
         Measurement::Pose(p) => {
             let iso = p.to_isometry().map_err(measurement)?;
             Reading {
@@ -1090,10 +1186,10 @@ pub fn validate(
             rotation: Some(o.to_unit_quaternion().map_err(measurement)?),
             contributors: Contributors::ORIENTATION,
         },
-        Measurement::Marg(_) | Measurement::Blobs(_) | Measurement::Lighthouse(_) => {
+        Measurement::Blobs(_) | Measurement::Lighthouse(_) => {
             return Ok(None);
         }
-    }))
+    })))
 }
 
 #[cfg(test)]

@@ -1,10 +1,14 @@
 //! Per-target processing: registration applied, velocity estimated,
 //! staleness tracked, poses produced.
 
-use nalgebra::{Isometry3, Point3, Similarity3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Quaternion, Similarity3, Translation3, UnitQuaternion, Vector3};
+use trackbus_filters::smooth::{OneEuroConfig, PoseSmoother, SmootherConfig};
 use trackbus_schema::{
-    ClockDomain, Contributors, Pose, PoseHeader, PoseState, RawHeader, SourceRef,
+    ClockDomain, Contributors, Marg, Pose, PoseHeader, PoseState, RawHeader, SourceRef,
 };
+use trackbus_support::lab::{FilterOptions, MadgwickOptions};
+
+use crate::inertial::{Inertial, InertialSkip};
 
 /// The transforms that turn a sensor reading into a target pose.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -89,6 +93,30 @@ pub struct TargetSpec {
     pub lost_after_nanos: u64,
     /// Weight of the newest velocity estimate.
     pub velocity_smoothing: f64,
+    /// Orientation filter settings for MARG samples.
+    pub madgwick: MadgwickOptions,
+    /// Smoothing of the poses, if any.
+    pub filter: Option<FilterOptions>,
+}
+
+/// The smoother of a target's `filter` table.
+pub fn smoother_config(f: &FilterOptions) -> SmootherConfig {
+    match *f {
+        FilterOptions::MovingAverage { window } => SmootherConfig::MovingAverage { window },
+        FilterOptions::OneEuro {
+            min_cutoff_hz,
+            beta,
+            d_cutoff_hz,
+            min_cutoff_rot_hz,
+            beta_rot,
+        } => SmootherConfig::OneEuro(OneEuroConfig {
+            min_cutoff_hz,
+            beta,
+            d_cutoff_hz,
+            min_cutoff_rot_hz: min_cutoff_rot_hz.unwrap_or(min_cutoff_hz),
+            beta_rot: beta_rot.unwrap_or(beta),
+        }),
+    }
 }
 
 /// One target's running state.
@@ -109,13 +137,42 @@ pub struct TargetState {
     window_count: u64,
     /// Pose rate over the last window, Hz.
     pub rate_hz: f32,
+    /// Least silence before the target is declared stale, ns.
+    stale_floor_nanos: u64,
+    /// For this long after a stale target turned fresh again, it takes twice
+    /// the silence to declare it stale again, ns.
+    hysteresis_nanos: u64,
+    /// Fusion-clock time the target last turned fresh again after being
+    /// stale (0: never).
+    recovered_at: u64,
+    /// Stale → fresh again transitions.
+    pub flaps: u32,
+    /// The device period of the newest update or check, ns.
+    period_seen: u64,
+    /// The orientation filter, once a MARG sample arrived.
+    inertial: Option<Inertial>,
+    /// The smoothing filter, if the target has one.
+    smoother: Option<PoseSmoother>,
+    /// The newest pose before the smoother, not yet taken for publishing.
+    unfiltered: Option<(PoseHeader, Pose)>,
+    /// Lag the smoother added to the newest pose, ns.
+    pub filter_lag_nanos: u64,
 }
 
 impl TargetState {
     /// A target with no pose yet.
     pub fn new(spec: TargetSpec) -> Self {
         let pose = Pose::empty(spec.name);
+        // The lab check refuses bad settings; a refused one here means none.
+        let smoother = spec
+            .filter
+            .as_ref()
+            .and_then(|f| PoseSmoother::new(smoother_config(f)).ok());
         Self {
+            inertial: None,
+            smoother,
+            unfiltered: None,
+            filter_lag_nanos: 0,
             spec,
             tracker_from_sensor: Isometry3::identity(),
             has_reading: false,
@@ -127,7 +184,58 @@ impl TargetState {
             window_start: 0,
             window_count: 0,
             rate_hz: 0.0,
+            stale_floor_nanos: 0,
+            hysteresis_nanos: 0,
+            recovered_at: 0,
+            flaps: 0,
+            period_seen: 0,
         }
+    }
+
+    /// Staleness beyond the two-period rule (`[fusion] stale_floor_ms`,
+    /// `stale_hysteresis_ms`): a floor on the silence that declares a target
+    /// stale, and, for `hysteresis_nanos` after a stale target turned fresh
+    /// again, twice the silence before it is declared stale again, so a
+    /// device whose samples arrive just around the threshold on a loaded
+    /// machine does not flap ok/stale/ok on every screen and reader.
+    pub fn with_stale_policy(mut self, floor_nanos: u64, hysteresis_nanos: u64) -> Self {
+        self.stale_floor_nanos = floor_nanos;
+        self.hysteresis_nanos = hysteresis_nanos;
+        self
+    }
+
+    /// A MARG sample of this target's sensor taken at `t_sample` (ns): the
+    /// reading its orientation filter gives (orientation only; inertial,
+    /// and magnetic when the magnetometer was used).
+    pub fn marg_reading(&mut self, t_sample: u64, m: &Marg) -> Result<Reading, InertialSkip> {
+        let spec = &self.spec;
+        let inertial = match &mut self.inertial {
+            Some(i) => i,
+            None => {
+                let made = Inertial::new(&spec.madgwick)
+                    .or_else(|| Inertial::new(&MadgwickOptions::default()))
+                    .ok_or(InertialSkip::NoGyro)?;
+                self.inertial.insert(made)
+            }
+        };
+        let (rotation, contributors) = inertial.update(t_sample, m)?;
+        Ok(Reading {
+            position: None,
+            rotation: Some(rotation),
+            contributors,
+        })
+    }
+
+    /// The orientation filter, once the target had a MARG sample (for
+    /// fusing it with another source at that source's sample time).
+    pub fn inertial(&self) -> Option<&Inertial> {
+        self.inertial.as_ref()
+    }
+
+    /// The pose before the smoother that the last [`TargetState::update`]
+    /// produced, once (targets without a filter have none).
+    pub fn take_unfiltered(&mut self) -> Option<(PoseHeader, Pose)> {
+        self.unfiltered.take()
     }
 
     /// The newest pose and its header.
@@ -174,15 +282,62 @@ impl TargetState {
             return Err(BadPose::OutsideWorkspace(p.norm()));
         }
 
-        let t_sample = if raw.t_sample_nanos > 0 {
+        let t_measured = if raw.t_sample_nanos > 0 {
             raw.t_sample_nanos
         } else {
             raw.t_read_nanos
         };
+        // Smoothing: the pose published is the filter's; it describes the
+        // body `lag` before the newest sample, and its t_sample says so
+        // (latency figures then include the filter). The pose before the
+        // filter is kept for the unfiltered service.
+        let raw_pose = display_from_target;
+        let mut lag_nanos = 0;
+        let display_from_target = match &mut self.smoother {
+            None => raw_pose,
+            Some(sm) => {
+                let p = raw_pose.translation.vector;
+                let q = raw_pose.rotation;
+                let out = sm.update(
+                    t_measured as f64 * 1e-9,
+                    reading.position.map(|_| [p.x, p.y, p.z]),
+                    reading.rotation.map(|_| [q.w, q.i, q.j, q.k]),
+                );
+                let prev = self.pose.isometry();
+                let keep_prev = self.has_reading;
+                let pos = match out.position {
+                    Some(v) => Vector3::from(v),
+                    None if keep_prev => prev.translation.vector,
+                    None => p,
+                };
+                let rot = match out.orientation {
+                    Some(v) => {
+                        UnitQuaternion::new_normalize(Quaternion::new(v[0], v[1], v[2], v[3]))
+                    }
+                    None if keep_prev => prev.rotation,
+                    None => q,
+                };
+                if !pos.iter().chain(rot.coords.iter()).all(|v| v.is_finite()) {
+                    return Err(BadPose::NonFinite);
+                }
+                if out.lag_s.is_finite() && out.lag_s > 0.0 {
+                    lag_nanos = ((out.lag_s * 1e9) as u64).min(t_measured.saturating_sub(1));
+                }
+                Isometry3::from_parts(Translation3::from(pos), rot)
+            }
+        };
+        let t_sample = t_measured - lag_nanos;
         let (lin, ang) = self.velocity(&display_from_target, t_sample);
         self.tracker_from_sensor = tracker_from_sensor;
         self.has_reading = true;
 
+        if self.pose.state() == PoseState::Stale {
+            // Fresh again: a flap. The hysteresis counts from here.
+            self.flaps = self.flaps.saturating_add(1);
+            self.recovered_at = t_in;
+        }
+        self.t_in_last = t_in;
+        self.period_seen = period_nanos;
         let stale_after = self.stale_after_nanos(period_nanos);
         let mut pose = Pose::empty(self.spec.name);
         pose.set_isometry(&display_from_target);
@@ -218,8 +373,16 @@ impl TargetState {
             reserved: [0; 3],
         };
         header.source_count = 1;
+        self.filter_lag_nanos = lag_nanos;
+        self.unfiltered = self.smoother.as_ref().map(|_| {
+            let mut raw_out = pose;
+            raw_out.set_isometry(&raw_pose);
+            raw_out.stale_after_nanos = t_in.saturating_sub(t_measured) + stale_after;
+            let mut h = header;
+            h.t_sample_nanos = t_measured;
+            (h, raw_out)
+        });
         self.seq += 1;
-        self.t_in_last = t_in;
         self.count(t_in);
         self.pose = pose;
         self.header = header;
@@ -259,8 +422,19 @@ impl TargetState {
         }
     }
 
+    /// The silence after which the target is stale: `stale_after_periods`
+    /// periods (the detection rule), at least the floor, doubled while the
+    /// newest sample came within the hysteresis time of a recovery.
     fn stale_after_nanos(&self, period_nanos: u64) -> u64 {
-        (self.spec.stale_after_periods * period_nanos as f64) as u64
+        let base = ((self.spec.stale_after_periods * period_nanos as f64) as u64)
+            .max(self.stale_floor_nanos);
+        let recovering = self.recovered_at > 0
+            && self.t_in_last.saturating_sub(self.recovered_at) < self.hysteresis_nanos;
+        if recovering {
+            base.saturating_mul(2)
+        } else {
+            base
+        }
     }
 
     fn count(&mut self, now: u64) {
@@ -304,6 +478,7 @@ impl TargetState {
     /// At fusion-clock `now`: if the target just became stale or lost,
     /// the pose announcing it (the last good pose, velocities zeroed).
     pub fn check(&mut self, now: u64, period_nanos: u64) -> Option<(PoseHeader, Pose)> {
+        self.period_seen = period_nanos;
         let silent = now.saturating_sub(self.t_in_last);
         let next = match self.pose.state() {
             PoseState::Ok | PoseState::Predicted
@@ -334,6 +509,10 @@ impl TargetState {
             poses: self.poses,
             rate_hz: self.rate_hz,
             flags: 0,
+            flaps: self.flaps,
+            stale_after_us: u32::try_from(self.stale_after_nanos(self.period_seen) / 1000)
+                .unwrap_or(u32::MAX),
+            ..trackbus_schema::TargetStatus::default()
         }
     }
 }
@@ -360,6 +539,8 @@ mod tests {
             stale_after_periods: 2.0,
             lost_after_nanos: 1_000_000_000,
             velocity_smoothing: 1.0,
+            madgwick: MadgwickOptions::default(),
+            filter: None,
         }
     }
 
@@ -446,6 +627,163 @@ mod tests {
             (p.interocular_m - 0.0).abs() < 1e-9,
             "identity frames carry no IPD"
         );
+    }
+
+    /// One sample at fusion-clock `t_in` (period 10 ms).
+    fn sample(t: &mut TargetState, t_in: u64) -> PoseState {
+        t.update(
+            &reading(&iso([0.0; 3], [0.0; 3])),
+            &raw(t_in - 1000),
+            0,
+            t_in,
+            &Frames::identity(),
+            10_000_000,
+            1,
+            1000.0,
+        )
+        .unwrap()
+        .1
+        .state()
+    }
+
+    #[test]
+    fn a_floor_in_ms_holds_off_stale_for_fast_devices() {
+        let period = 10_000_000;
+        let mut t = TargetState::new(spec()).with_stale_policy(50_000_000, 0);
+        let t0 = 5_000_000_000;
+        sample(&mut t, t0);
+        // Two periods (20 ms) is below the 50 ms floor: not stale yet.
+        assert!(t.check(t0 + 3 * period, period).is_none());
+        assert_eq!(t.deadline(period), Some(t0 + 50_000_000 + 1));
+        assert!(t.check(t0 + 50_000_000, period).is_none());
+        let (_, p) = t
+            .check(t0 + 50_000_001, period)
+            .expect("stale past the floor");
+        assert_eq!(p.state(), PoseState::Stale);
+        // Without a floor the two-period rule alone decides, as before.
+        let mut t = TargetState::new(spec());
+        sample(&mut t, t0);
+        assert!(t.check(t0 + 2 * period + 1, period).is_some());
+    }
+
+    #[test]
+    fn hysteresis_after_a_flap_then_the_two_period_rule_again_and_flaps_are_counted() {
+        let period = 10_000_000;
+        let mut t = TargetState::new(spec()).with_stale_policy(0, 1_000_000_000);
+        let t0 = 5_000_000_000;
+        sample(&mut t, t0);
+        assert!(
+            t.check(t0 + 2 * period + 1, period).is_some(),
+            "two-period rule"
+        );
+        assert_eq!(t.status().flaps, 0);
+        // Fresh again: one flap.
+        let t1 = t0 + 3 * period;
+        assert_eq!(sample(&mut t, t1), PoseState::Ok);
+        assert_eq!(t.status().flaps, 1);
+        assert_eq!(t.status().stale_after_us, 40_000);
+        // Right after the flap, three periods of silence is not stale (four are).
+        assert!(t.check(t1 + 3 * period, period).is_none());
+        assert!(t.check(t1 + 4 * period + 1, period).is_some());
+        assert_eq!(sample(&mut t, t1 + 5 * period), PoseState::Ok);
+        assert_eq!(t.status().flaps, 2);
+        // A second of steady samples later, the two-period rule holds again.
+        let mut now = t1 + 5 * period;
+        while now < t1 + 5 * period + 1_000_000_000 {
+            now += period;
+            assert_eq!(sample(&mut t, now), PoseState::Ok);
+        }
+        assert_eq!(t.status().stale_after_us, 20_000);
+        assert!(t.check(now + 2 * period + 1, period).is_some());
+        assert_eq!(t.status().flaps, 2, "a stale without a recovery is no flap");
+    }
+
+    #[test]
+    fn a_smoothed_target_publishes_the_filtered_pose_with_its_lag_and_keeps_the_raw_one() {
+        let mut sp = spec();
+        sp.filter = Some(FilterOptions::MovingAverage { window: 5 });
+        let mut t = TargetState::new(sp);
+        let f = Frames::identity();
+        let period = 10_000_000u64;
+        let t0 = 1_000_000_000u64;
+        let mut last = None;
+        for k in 0..20u64 {
+            // A ramp at 1 m/s along x.
+            let x = k as f64 * 0.01;
+            let ts = t0 + k * period;
+            let out = t
+                .update(
+                    &reading(&iso([x, 0.0, 0.0], [0.0; 3])),
+                    &raw(ts),
+                    0,
+                    ts + 100,
+                    &f,
+                    period,
+                    1,
+                    1000.0,
+                )
+                .unwrap();
+            let (uh, up) = t
+                .take_unfiltered()
+                .expect("a filtered target keeps its raw pose");
+            assert!(t.take_unfiltered().is_none(), "taken once");
+            assert_eq!(up.pos_m[0], x);
+            assert_eq!(uh.t_sample_nanos, ts);
+            last = Some((out, ts, x));
+        }
+        let ((h, p), ts, x) = last.unwrap();
+        // Mean of the last five: two periods behind, and the stamp says so.
+        assert!((p.pos_m[0] - (x - 0.02)).abs() < 1e-12, "{}", p.pos_m[0]);
+        assert_eq!(t.filter_lag_nanos, 2 * period);
+        assert_eq!(h.t_sample_nanos, ts - 2 * period);
+        // Its velocity is that of the ramp.
+        assert!((p.lin_vel_m_s[0] - 1.0).abs() < 1e-9);
+        // Without a filter nothing is kept.
+        let mut plain = TargetState::new(spec());
+        plain
+            .update(
+                &reading(&Isometry3::identity()),
+                &raw(t0),
+                0,
+                t0,
+                &f,
+                period,
+                1,
+                1000.0,
+            )
+            .unwrap();
+        assert!(plain.take_unfiltered().is_none());
+    }
+
+    #[test]
+    fn marg_samples_give_orientation_readings() {
+        let mut t = TargetState::new(spec());
+        let m = Marg {
+            gyro_rad_s: [0.0; 3],
+            accel_m_s2: [0.0, 0.0, 9.81],
+            mag_ut: [20.0, 0.0, -40.0],
+            temperature_c: f64::NAN,
+            valid: Marg::GYRO | Marg::ACCEL | Marg::MAG,
+            reserved: 0,
+        };
+        // The first sample starts the filter's clock; the second is a MARG update.
+        let first = t.marg_reading(1_000_000_000, &m).unwrap();
+        assert_eq!(first.contributors, Contributors::INERTIAL);
+        let r = t.marg_reading(1_010_000_000, &m).unwrap();
+        assert!(r.position.is_none());
+        assert!(r.rotation.is_some());
+        assert_eq!(
+            r.contributors,
+            Contributors::INERTIAL | Contributors::MAGNETIC
+        );
+        assert!(t.inertial().is_some());
+        let mut bad = m;
+        bad.gyro_rad_s[0] = f64::NAN;
+        assert!(t.marg_reading(1_020_000_000, &bad).is_err());
+        let mut no_mag = m;
+        no_mag.valid = Marg::GYRO | Marg::ACCEL;
+        let r = t.marg_reading(1_030_000_000, &no_mag).unwrap();
+        assert_eq!(r.contributors, Contributors::INERTIAL);
     }
 
     #[test]

@@ -53,20 +53,12 @@ pub const FLAG_TIME: u16 = 16;
 /// Width of the frame's timestamp counter, bits.
 pub const TIME_BITS: u8 = 32;
 
-/// CRC-16/CCITT-FALSE of `bytes`.
+/// CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final
+/// xor) of `bytes`, by the `crc` crate's table-driven implementation of the
+/// catalogued algorithm.
 pub fn crc16(bytes: &[u8]) -> u16 {
-    let mut crc: u16 = 0xFFFF;
-    for &b in bytes {
-        crc ^= u16::from(b) << 8;
-        for _ in 0..8 {
-            crc = if crc & 0x8000 != 0 {
-                (crc << 1) ^ 0x1021
-            } else {
-                crc << 1
-            };
-        }
-    }
-    crc
+    const CCITT_FALSE: crc::Crc<u16> = crc::Crc::<u16>::new(&crc::CRC_16_IBM_3740);
+    CCITT_FALSE.checksum(bytes)
 }
 
 /// A MARG frame for `r` with sequence number `seq`, as a device sends it.
@@ -280,6 +272,32 @@ mod tests {
     fn crc_is_ccitt_false() {
         assert_eq!(crc16(b"123456789"), 0x29B1);
         assert_eq!(crc16(b""), 0xFFFF);
+        // The bitwise definition this parser used before the `crc` crate:
+        // the same result on every frame the tests encode and on random bytes.
+        let bitwise = |bytes: &[u8]| {
+            let mut c: u16 = 0xFFFF;
+            for &b in bytes {
+                c ^= u16::from(b) << 8;
+                for _ in 0..8 {
+                    c = if c & 0x8000 != 0 {
+                        (c << 1) ^ 0x1021
+                    } else {
+                        c << 1
+                    };
+                }
+            }
+            c
+        };
+        let mut x: u32 = 12345;
+        for len in 0..200 {
+            let bytes: Vec<u8> = (0..len)
+                .map(|_| {
+                    x = x.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                    (x >> 16) as u8
+                })
+                .collect();
+            assert_eq!(crc16(&bytes), bitwise(&bytes), "{len} bytes");
+        }
     }
 
     #[test]

@@ -530,7 +530,7 @@ impl Registration {
         };
         let body = toml::to_string(&doc).unwrap_or_default();
         format!(
-            "# trackbus registration: written by `trackbus register`; see README \"Registration\".\n{body}"
+            "# trackbus registration: written by `trackbus register`; see docs/registration.md.\n{body}"
         )
     }
 
@@ -558,8 +558,12 @@ pub fn backup_path(path: &Path) -> PathBuf {
     path.with_file_name(name)
 }
 
-/// Writes `bytes` to `path` through a temporary file, fsync and rename.
+/// Writes `bytes` to `path` through a temporary file in the same directory
+/// (tempfile: a name nobody else holds, removed on any failure), fsync of
+/// the file, an atomic rename (`persist`), and fsync of the directory so the
+/// rename itself survives a power cut.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SaveError> {
+    use std::os::unix::fs::PermissionsExt;
     let io = |source| SaveError::Io {
         path: path.to_owned(),
         source,
@@ -568,22 +572,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SaveError> {
         Some(d) if !d.as_os_str().is_empty() => d.to_owned(),
         _ => PathBuf::from("."),
     };
-    let mut tmp_name = path.file_name().unwrap_or_default().to_os_string();
-    tmp_name.push(format!(".tmp-{}", std::process::id()));
-    let tmp = dir.join(tmp_name);
-    let result = (|| {
-        let mut f = fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)?;
-        // Make the rename itself durable.
-        fs::File::open(&dir)?.sync_all()
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result.map_err(io)
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&format!(".{name}.tmp-"))
+        // Readable like a file an editor writes (tempfile's default is 0600).
+        .permissions(fs::Permissions::from_mode(0o644))
+        .tempfile_in(&dir)
+        .map_err(io)?;
+    tmp.write_all(bytes).map_err(io)?;
+    tmp.as_file().sync_all().map_err(io)?;
+    tmp.persist(path).map_err(|e| io(e.error))?;
+    fs::File::open(&dir).and_then(|d| d.sync_all()).map_err(io)
 }
 
 #[cfg(test)]
@@ -799,6 +798,13 @@ mod tests {
             .filter(|e| e.file_name().to_string_lossy().contains(".tmp-"))
             .collect();
         assert!(leftovers.is_empty());
+        use std::os::unix::fs::PermissionsExt;
+        let mode = fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode & 0o644, 0o644, "mode {mode:o}");
+        // A write that cannot happen leaves the file in force as it was.
+        let before = fs::read(&path).unwrap();
+        assert!(write_atomic(&dir.join("no-such-dir/registration.toml"), b"x").is_err());
+        assert_eq!(fs::read(&path).unwrap(), before);
         fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -13,7 +13,7 @@ use trackbus_client::Bus;
 use trackbus_schema::PoseState;
 use trackbus_support::BusArgs;
 
-use crate::stats::{Percentiles, fmt_nanos, parse_duration};
+use crate::stats::{Dist, Percentiles, fmt_nanos, parse_duration};
 
 /// Measure per-stage latency on a running bus and check it against a budget.
 ///
@@ -35,6 +35,9 @@ use crate::stats::{Percentiles, fmt_nanos, parse_duration};
 pub struct LatencyArgs {
     #[command(flatten)]
     bus: BusArgs,
+    /// Lab file whose `[lab] bus` is the default bus (like `trackbus up LAB.TOML`)
+    #[arg(long, value_name = "LAB.TOML")]
+    config: Option<std::path::PathBuf>,
     /// Only these targets (repeatable) [default: every target]
     #[arg(long = "target", value_name = "NAME")]
     targets: Vec<String>,
@@ -52,20 +55,17 @@ pub struct LatencyArgs {
     json: bool,
 }
 
-const STAGES: [&str; 6] = [
-    "sample → driver read",
-    "driver read → publish",
-    "publish → fusion in",
-    "fusion in → out",
-    "fusion out → client",
-    "sample → client (e2e)",
-];
+// The stages and how they are computed from a pose's stamps are shared
+// with `trackbus eval latency` (which reads them from recordings too).
+use trackbus_eval::latency::{STAGES, stage_nanos};
 
 #[derive(Debug, Default)]
 struct TargetSamples {
-    stages: [Vec<u64>; 6],
-    transit: Vec<u64>,
-    renderer_age: Vec<u64>,
+    stages: [Dist; 6],
+    transit: Dist,
+    /// Bridged poses: origin bridge out → this host's bridge in.
+    hop: Dist,
+    renderer_age: Dist,
 }
 
 #[derive(Debug, Serialize)]
@@ -81,6 +81,13 @@ struct TargetJson {
     poses: usize,
     stages: Vec<StageJson>,
     serial_transit_p50_ns: u64,
+    /// Poses that came over the network: the bridge hop (origin bridge out
+    /// → this host's bridge in), part of "fusion out → client".
+    #[serde(skip_serializing_if = "Option::is_none")]
+    network_hop: Option<Percentiles>,
+    /// Sample → client (e2e) as a text histogram, for the table.
+    #[serde(skip)]
+    histogram: Vec<String>,
     renderer_age: Percentiles,
     /// Which chain the budget was checked on, and its p99.
     checked: String,
@@ -90,9 +97,9 @@ struct TargetJson {
 /// Frames one renderer reported for one target.
 #[derive(Debug, Default)]
 struct FrameSamples {
-    sample_to_read: Vec<u64>,
-    read_to_photon: Vec<u64>,
-    sample_to_photon: Vec<u64>,
+    sample_to_read: Dist,
+    read_to_photon: Dist,
+    sample_to_photon: Dist,
     measured: usize,
     predicted: usize,
 }
@@ -122,7 +129,11 @@ struct Report {
 }
 
 pub fn run(args: LatencyArgs) -> anyhow::Result<ExitCode> {
-    let bus_name = args.bus.resolve(None).context("invalid bus name")?;
+    let lab = match &args.config {
+        Some(p) => Some(trackbus_support::lab::Lab::load(p)?),
+        None => None,
+    };
+    let bus_name = args.bus.resolve(lab.as_ref()).context("invalid bus name")?;
     let bus = Bus::open_as(bus_name.as_str(), "latency")?;
     let mut stream = bus
         .pose_stream()
@@ -223,19 +234,13 @@ pub fn run(args: LatencyArgs) -> anyhow::Result<ExitCode> {
             if p.pose.state() == PoseState::Ok && wanted.iter().any(|w| w == name) {
                 let h = &p.header;
                 let e = m.entry(name.to_owned()).or_default();
-                let d = |a: u64, b: u64| b.saturating_sub(a);
-                let v = [
-                    d(h.t_sample_nanos, h.t_read_nanos),
-                    d(h.t_read_nanos, h.t_publish_nanos),
-                    d(h.t_publish_nanos, h.t_fusion_in_nanos),
-                    d(h.t_fusion_in_nanos, h.t_fusion_out_nanos),
-                    d(h.t_fusion_out_nanos, p.t_read_nanos),
-                    d(h.t_sample_nanos, p.t_read_nanos),
-                ];
-                for (k, x) in v.into_iter().enumerate() {
+                for (k, x) in stage_nanos(h, p.t_read_nanos).into_iter().enumerate() {
                     e.stages[k].push(x);
                 }
                 e.transit.push(h.transit_nanos);
+                if let Some(hop) = h.hop_nanos() {
+                    e.hop.push(hop);
+                }
             }
             r = stream.try_next();
         }
@@ -259,12 +264,12 @@ pub fn run(args: LatencyArgs) -> anyhow::Result<ExitCode> {
             .map(|((renderer, target), f)| RendererJson {
                 renderer: renderer.clone(),
                 target: target.clone(),
-                frames: f.sample_to_photon.len(),
+                frames: usize::try_from(f.sample_to_photon.len()).unwrap_or(usize::MAX),
                 photon_measured: f.measured,
                 predicted: f.predicted,
-                sample_to_read: Percentiles::of(&mut f.sample_to_read),
-                read_to_photon: Percentiles::of(&mut f.read_to_photon),
-                sample_to_photon: Percentiles::of(&mut f.sample_to_photon),
+                sample_to_read: f.sample_to_read.percentiles(),
+                read_to_photon: f.read_to_photon.percentiles(),
+                sample_to_photon: f.sample_to_photon.percentiles(),
             })
             .collect(),
     };
@@ -278,6 +283,8 @@ pub fn run(args: LatencyArgs) -> anyhow::Result<ExitCode> {
                 poses: 0,
                 stages: Vec::new(),
                 serial_transit_p50_ns: 0,
+                network_hop: None,
+                histogram: Vec::new(),
                 renderer_age: Percentiles::default(),
                 checked: "no fresh pose".into(),
                 checked_p99_ns: 0,
@@ -289,11 +296,11 @@ pub fn run(args: LatencyArgs) -> anyhow::Result<ExitCode> {
             .zip(s.stages.iter_mut())
             .map(|(stage, v)| StageJson {
                 stage,
-                p: Percentiles::of(v),
+                p: v.percentiles(),
             })
             .collect();
         let e2e = stages[5].p;
-        let renderer_age = Percentiles::of(&mut s.renderer_age);
+        let renderer_age = s.renderer_age.percentiles();
         // The longest chain seen: sample → photons of the slowest renderer
         // that reports frames of this target; else the age of the pose a
         // renderer-style reader got.
@@ -322,7 +329,9 @@ pub fn run(args: LatencyArgs) -> anyhow::Result<ExitCode> {
         report.targets.push(TargetJson {
             target: name.clone(),
             poses: e2e.n,
-            serial_transit_p50_ns: Percentiles::of(&mut s.transit).p50,
+            serial_transit_p50_ns: s.transit.percentiles().p50,
+            network_hop: (!s.hop.is_empty()).then(|| s.hop.percentiles()),
+            histogram: s.stages[5].bars(10, 40),
             renderer_age,
             stages,
             checked,
@@ -392,6 +401,12 @@ fn print_table(r: &Report) {
             row(s.stage, &s.p);
         }
         row("renderer sees age", &t.renderer_age);
+        if !t.histogram.is_empty() {
+            println!("  sample → client (e2e), poses:");
+            for l in &t.histogram {
+                println!("    {l}");
+            }
+        }
         for f in r.renderers.iter().filter(|f| f.target == t.target) {
             let how = if f.photon_measured == f.frames {
                 "measured"
@@ -422,6 +437,10 @@ fn print_table(r: &Report) {
                 "  (serial transit included in the first stage: {})",
                 fmt_nanos(t.serial_transit_p50_ns)
             );
+        }
+        if let Some(h) = &t.network_hop {
+            row("  network hop (bridge out → in)", h);
+            println!("  (the pose came over the network: the hop is part of fusion out → client)");
         }
     }
     if let Some(b) = r.budget_ns {

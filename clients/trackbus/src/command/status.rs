@@ -7,9 +7,10 @@ use iceoryx2::node::{Node, NodeState, NodeView};
 use iceoryx2::prelude::{CallbackProgression, ipc};
 use serde::Serialize;
 use trackbus_client::Bus;
+use trackbus_schema::bridge::bridged_state_str;
 use trackbus_schema::{
-    BusStatus, Contributors, PoseState, RejectReason, TARGET_SENSOR_SILENT, TARGET_UNREGISTERED,
-    now_nanos,
+    BridgeStatus, BusStatus, Contributors, PoseState, RejectReason, TARGET_SENSOR_SILENT,
+    TARGET_UNREGISTERED, now_nanos,
 };
 use trackbus_support::BusArgs;
 
@@ -26,10 +27,14 @@ use crate::screen::{ProcRow, render_status};
 pub struct StatusArgs {
     #[command(flatten)]
     bus: BusArgs,
+    /// Lab file whose `[lab] bus` is the default bus (like `trackbus up LAB.TOML`)
+    #[arg(long, value_name = "LAB.TOML")]
+    config: Option<std::path::PathBuf>,
     /// Print JSON instead of tables
     #[arg(long)]
     json: bool,
-    /// Refresh every second until Ctrl-C
+    /// Refresh every second until Ctrl-C (the screen is redrawn in place
+    /// on a terminal; into a pipe each snapshot is printed after the last)
     #[arg(long)]
     watch: bool,
     /// How long to wait for a status snapshot
@@ -43,7 +48,11 @@ struct DeviceJson {
     configured: bool,
     driver_pid: u32,
     state: &'static str,
+    /// Samples per second, all sensors.
     rate_hz: f32,
+    /// Samples per second of one sensor (`rate_hz` / sensors seen): what
+    /// `expected_rate_hz` is.
+    rate_per_sensor_hz: f32,
     expected_rate_hz: f32,
     last_seq: u64,
     received: u64,
@@ -70,6 +79,13 @@ struct TargetJson {
     sensor_silent: bool,
     /// No registration for its tracking system: raw tracker coordinates.
     unregistered: bool,
+    /// Its tracking system (`system` of its device, else the device id).
+    system: String,
+    /// Times it went stale and fresh again since the fusion service started.
+    flaps: u32,
+    /// Silence after which it is declared stale, ms (two periods, the
+    /// `[fusion]` floor and hysteresis applied).
+    stale_after_ms: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -115,6 +131,7 @@ fn to_json(bus: &str, s: &BusStatus) -> StatusJson {
                 driver_pid: d.driver_pid,
                 state: d.state().as_str(),
                 rate_hz: d.rate_hz,
+                rate_per_sensor_hz: crate::screen::rate_per_sensor(d).0,
                 expected_rate_hz: d.expected_rate_hz,
                 last_seq: d.last_seq,
                 received: d.received,
@@ -140,6 +157,9 @@ fn to_json(bus: &str, s: &BusStatus) -> StatusJson {
                 age_ms: age(t.t_sample_nanos),
                 sensor_silent: t.flags & TARGET_SENSOR_SILENT != 0,
                 unregistered: t.flags & TARGET_UNREGISTERED != 0,
+                system: t.system.to_string(),
+                flaps: t.flaps,
+                stale_after_ms: f64::from(t.stale_after_us) / 1e3,
             })
             .collect(),
     }
@@ -183,31 +203,185 @@ fn driver_rows(nodes: &[(String, i32, String)]) -> Vec<ProcRow> {
         .collect()
 }
 
+/// The status snapshot of every bridge on the bus (`<bus>/v1/bridge/*`).
+fn bridges(bus: &Bus, timeout: Duration) -> Vec<BridgeStatus> {
+    use iceoryx2::prelude::ServiceName;
+    use iceoryx2::service::Service as _;
+    let prefix = bus.name().bridge_prefix();
+    let mut names = Vec::new();
+    let _ = ipc::Service::list(bus.node().config(), |d| {
+        let n = d.static_details.name().as_str();
+        if n.starts_with(&prefix) && matches!(
+            d.static_details.messaging_pattern(),
+            iceoryx2::service::static_config::messaging_pattern::MessagingPattern::PublishSubscribe(_)
+        ) {
+            names.push(n.to_owned());
+        }
+        CallbackProgression::Continue
+    });
+    names.sort();
+    names.dedup();
+    let mut out = Vec::new();
+    for n in names {
+        let Ok(name) = ServiceName::new(&n) else {
+            continue;
+        };
+        let Ok(service) = bus
+            .node()
+            .service_builder(&name)
+            .publish_subscribe::<BridgeStatus>()
+            .open()
+        else {
+            continue;
+        };
+        let Ok(sub) = service.subscriber_builder().create() else {
+            continue;
+        };
+        let deadline = std::time::Instant::now() + timeout.min(Duration::from_millis(600));
+        let mut got = None;
+        while got.is_none() && std::time::Instant::now() < deadline {
+            while let Ok(Some(s)) = sub.receive() {
+                got = Some(*s.payload());
+            }
+            if got.is_none() {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        out.extend(got);
+    }
+    out
+}
+
+fn bridge_json(b: &BridgeStatus) -> serde_json::Value {
+    let now = now_nanos();
+    serde_json::json!({
+        "host_domain": format!("{:08x}", b.domain),
+        "role": b.role_str(),
+        "pid": b.pid,
+        "status_age_ms": now.saturating_sub(b.t_nanos) as f64 / 1e6,
+        "received": b.received,
+        "sent": b.sent,
+        "malformed": b.malformed,
+        "refused": b.refused,
+        "unsynced": b.unsynced,
+        "publish_errors": b.publish_errors,
+        "raw_in": b.raw_in,
+        "raw_out": b.raw_out,
+        "peers": b.peers().iter().map(|p| serde_json::json!({
+            "host": p.host.to_string(),
+            "domain": format!("{:08x}", p.domain),
+            "synced": p.synced != 0,
+            "offset_ns": p.offset_nanos,
+            "uncertainty_ns": p.uncertainty_nanos,
+            "rtt_ns": p.rtt_nanos,
+            "exchanges": p.exchanges,
+            "age_ms": now.saturating_sub(p.t_last_nanos) as f64 / 1e6,
+        })).collect::<Vec<_>>(),
+        "targets": b.targets().iter().map(|t| serde_json::json!({
+            "name": t.target.to_string(),
+            "state": bridged_state_str(t.state),
+            "from_domain": format!("{:08x}", t.domain),
+            "poses": t.poses,
+            "hop_ns": t.hop_nanos,
+            "other_origin": t.other_origin,
+            "age_ms": (t.t_last_nanos > 0).then(|| now.saturating_sub(t.t_last_nanos) as f64 / 1e6),
+        })).collect::<Vec<_>>(),
+    })
+}
+
+fn print_bridges(list: &[BridgeStatus]) {
+    let now = now_nanos();
+    for b in list {
+        println!(
+            "bridge ({}, pid {}): received {}, sent {}, malformed {}, refused {}, unsynced {}, raw in {}, raw out {}",
+            b.role_str(),
+            b.pid,
+            b.received,
+            b.sent,
+            b.malformed,
+            b.refused,
+            b.unsynced,
+            b.raw_in,
+            b.raw_out
+        );
+        for p in b.peers() {
+            let age = now.saturating_sub(p.t_last_nanos) as f64 / 1e9;
+            if p.synced == 0 {
+                println!(
+                    "  peer {}: clock not synced yet (last heard {age:.1} s ago)",
+                    p.host
+                );
+            } else {
+                println!(
+                    "  peer {}: clock offset {:+.3} ms ± {:.3} ms (rtt {:.3} ms, {} exchanges; last heard {age:.1} s ago)",
+                    p.host,
+                    p.offset_nanos as f64 / 1e6,
+                    p.uncertainty_nanos as f64 / 1e6,
+                    p.rtt_nanos as f64 / 1e6,
+                    p.exchanges
+                );
+            }
+        }
+        for t in b.targets() {
+            println!(
+                "  target {:<16} {:<9} {} poses, hop {:.3} ms{}",
+                t.target.to_string(),
+                bridged_state_str(t.state),
+                t.poses,
+                t.hop_nanos as f64 / 1e6,
+                if t.other_origin > 0 {
+                    format!(", {} from a second origin dropped", t.other_origin)
+                } else {
+                    String::new()
+                }
+            );
+        }
+    }
+}
+
 pub fn run(args: StatusArgs) -> anyhow::Result<()> {
-    let bus_name = args.bus.resolve(None).context("invalid bus name")?;
+    let lab = match &args.config {
+        Some(p) => Some(trackbus_support::lab::Lab::load(p)?),
+        None => None,
+    };
+    let bus_name = args.bus.resolve(lab.as_ref()).context("invalid bus name")?;
     let bus = Bus::open_as(bus_name.as_str(), "status")?;
+    // Screen codes only for a terminal: `status --watch | head` gets text.
+    let redraw = args.watch && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut reader = match bus.status() {
         Ok(r) => r,
-        Err(_) => return no_fusion(&bus),
+        Err(_) => return no_fusion(&bus, args.json, args.timeout),
     };
     loop {
         let Some(s) = reader.latest(args.timeout) else {
-            return no_fusion(&bus);
+            return no_fusion(&bus, args.json, args.timeout);
         };
+        let bridge_list = bridges(&bus, args.timeout);
         if args.json {
-            println!(
-                "{}",
-                serde_json::to_string_pretty(&to_json(bus_name.as_str(), &s))?
-            );
+            let mut v = serde_json::to_value(to_json(bus_name.as_str(), &s))?;
+            if let Some(o) = v.as_object_mut() {
+                o.insert(
+                    "bridges".into(),
+                    bridge_list.iter().map(bridge_json).collect(),
+                );
+            }
+            println!("{}", serde_json::to_string_pretty(&v)?);
         } else {
-            if args.watch {
-                print!("\x1b[H\x1b[2J");
+            if redraw {
+                let _ = crossterm::execute!(
+                    std::io::stdout(),
+                    crossterm::cursor::MoveTo(0, 0),
+                    crossterm::terminal::Clear(crossterm::terminal::ClearType::All)
+                );
+            } else if args.watch {
+                println!();
             }
             println!("bus {bus_name}");
             print!(
                 "{}",
                 render_status(Some(&s), &driver_rows(&live_nodes(&bus)), None)
             );
+            print_bridges(&bridge_list);
         }
         if !args.watch {
             return Ok(());
@@ -216,7 +390,23 @@ pub fn run(args: StatusArgs) -> anyhow::Result<()> {
     }
 }
 
-fn no_fusion(bus: &Bus) -> anyhow::Result<()> {
+fn no_fusion(bus: &Bus, json: bool, timeout: Duration) -> anyhow::Result<()> {
+    // A render node may run a bridge and no fusion service.
+    let bridge_list = bridges(bus, timeout);
+    if !bridge_list.is_empty() {
+        if json {
+            let v = serde_json::json!({
+                "bus": bus.name().to_string(),
+                "fusion_pid": 0,
+                "bridges": bridge_list.iter().map(bridge_json).collect::<Vec<_>>(),
+            });
+            println!("{}", serde_json::to_string_pretty(&v)?);
+        } else {
+            println!("bus {} (no fusion service on this bus)", bus.name());
+            print_bridges(&bridge_list);
+        }
+        return Ok(());
+    }
     let nodes = live_nodes(bus);
     let mut msg = format!(
         "no fusion service is publishing status on bus {} (start one with `trackbus up`)",

@@ -16,8 +16,9 @@ use trackbus_support::{BusArgs, Shutdown, shutdown};
 
 use crate::monitor::spawn_stream_reader;
 use crate::runtime;
+use crate::screen::plural;
 use crate::screen::{ProcRow, render_procs, render_status};
-use crate::supervisor::{Proc, ProcSpec, ProcState, find_binary};
+use crate::supervisor::{Proc, ProcSpec, ProcState, find_binary, find_command};
 
 /// Run a lab: the fusion service and one driver process per device.
 ///
@@ -112,11 +113,8 @@ fn specs(lab: &Lab, lab_path: &Path, bus: &str) -> anyhow::Result<Vec<ProcSpec>>
                     .command
                     .clone()
                     .context("driver = \"exec\" without command")?;
-                let resolved = if command.components().count() > 1 {
-                    lab.resolve(&command)
-                } else {
-                    command
-                };
+                let resolved = find_command(&command, &lab.base_dir())
+                    .map_err(|e| anyhow::anyhow!("device {}: {e}", d.id))?;
                 (resolved, d.config.args.iter().map(OsString::from).collect())
             }
         };
@@ -178,6 +176,17 @@ fn output_specs(lab: &Lab, lab_path: &Path, bus: &str) -> anyhow::Result<Vec<Pro
             });
         }
     }
+    if let Some(b) = lab.bridge.as_ref()
+        && b.enabled
+    {
+        out.push(ProcSpec {
+            key: "bridge".into(),
+            kind: "bridge".into(),
+            program: find_binary("trackbus-bridge").map_err(anyhow::Error::msg)?,
+            args: args(&[]),
+            fingerprint: fingerprint(b),
+        });
+    }
     Ok(out)
 }
 
@@ -203,26 +212,32 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
             args.lab.as_deref().unwrap_or(Path::new("demo")),
             bus.as_str(),
         )?;
+        // The demo runs from the runtime directory, with its registration there.
+        let registration = if user_file {
+            lab.registration_path()
+        } else {
+            runtime::path(bus.as_str()).join("registration.toml")
+        };
         println!(
-            "{} is valid: bus {}, {} devices ({}), {} targets ({}), registration {}",
+            "{} is valid: bus {}, {} ({}), {} ({}), registration {}",
             args.lab
                 .as_ref()
                 .map(|p| p.display().to_string())
                 .unwrap_or_else(|| "the demo lab".into()),
             bus,
-            lab.devices.len(),
+            plural(lab.devices.len(), "device", "devices"),
             lab.devices
                 .iter()
                 .map(|d| format!("{} [{}]", d.id, d.config.kind().as_str()))
                 .collect::<Vec<_>>()
                 .join(", "),
-            lab.targets.len(),
+            plural(lab.targets.len(), "target", "targets"),
             lab.targets
                 .iter()
                 .map(|t| t.name.to_string())
                 .collect::<Vec<_>>()
                 .join(", "),
-            lab.registration_path().display(),
+            registration.display(),
         );
         for s in &specs {
             println!("  {:<16} {}", s.key, s.program.display());

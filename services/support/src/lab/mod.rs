@@ -18,9 +18,12 @@
 //! glasses = true
 //! ```
 
+pub mod blob;
 pub mod fastrak;
+pub mod filter;
 pub mod lighthouse;
 pub mod marg;
+pub mod bridge;
 pub mod outputs;
 pub mod sim;
 pub mod vrpn;
@@ -33,9 +36,12 @@ use serde::{Deserialize, Serialize};
 use toml::Spanned;
 use trackbus_schema::{BusName, Name, NameError};
 
+pub use blob::BlobOptions;
 pub use fastrak::FastrakOptions;
+pub use filter::{FilterOptions, InitialAlignment, MadgwickOptions};
 pub use lighthouse::LighthouseOptions;
 pub use marg::MargOptions;
+pub use bridge::{BridgeRole, BridgeSection};
 pub use outputs::{OutputsSection, UdpFormat, UdpOutOptions, VrpnLayout, VrpnServeOptions};
 pub use sim::{Offset, SimOptions, SimSensor, Trajectory};
 pub use vrpn::VrpnOptions;
@@ -148,6 +154,20 @@ pub struct FusionSection {
     /// (drivers started by hand, make-before-break swaps).
     #[serde(default = "default_spare")]
     pub spare_devices: usize,
+    /// Least silence before a target is declared stale, ms, whatever its
+    /// device's rate (the two-period rule alone flags a 240 Hz device after
+    /// 8 ms); 0: no floor.
+    #[serde(default)]
+    pub stale_floor_ms: u64,
+    /// For this long after a stale target turned fresh again, ms, it takes
+    /// twice the usual silence to declare it stale again (a lab on a loaded
+    /// machine flaps ok/stale less); 0: no hysteresis.
+    #[serde(default = "default_stale_hysteresis_ms")]
+    pub stale_hysteresis_ms: u64,
+}
+
+fn default_stale_hysteresis_ms() -> u64 {
+    10_000
 }
 
 fn default_spin_us() -> u64 {
@@ -191,6 +211,8 @@ impl Default for FusionSection {
             max_sample_age_ms: default_max_sample_age_ms(),
             status_interval_ms: default_status_ms(),
             spare_devices: default_spare(),
+            stale_floor_ms: 0,
+            stale_hysteresis_ms: default_stale_hysteresis_ms(),
         }
     }
 }
@@ -276,6 +298,9 @@ pub enum DriverKind {
     /// `trackbus-lighthouse`: Lighthouse sweeps from a timing board or a
     /// simulated base station.
     Lighthouse,
+    /// `trackbus-blob`: IR LED blobs from a camera (V4L2, image files, or
+    /// the simulated camera).
+    Blob,
     /// A program of your own, given by `command`.
     Exec,
 }
@@ -289,8 +314,15 @@ impl DriverKind {
             Self::Marg => "marg",
             Self::Vrpn => "vrpn",
             Self::Lighthouse => "lighthouse",
+            Self::Blob => "blob",
             Self::Exec => "exec",
         }
+    }
+
+    /// Whether a driver of this kind can send MARG IMU samples (a `sim`
+    /// only with an `[imu]` table, which the caller checks separately).
+    pub fn may_send_marg(self) -> bool {
+        matches!(self, Self::Marg | Self::Sim | Self::Exec)
     }
 
     /// The binary the launcher runs for this kind (`exec` names its own).
@@ -301,6 +333,7 @@ impl DriverKind {
             Self::Marg => Some("trackbus-marg"),
             Self::Vrpn => Some("trackbus-vrpn"),
             Self::Lighthouse => Some("trackbus-lighthouse"),
+            Self::Blob => Some("trackbus-blob"),
             Self::Exec => None,
         }
     }
@@ -342,6 +375,9 @@ pub struct DeviceConfig {
     /// Options of `driver = "lighthouse"`.
     #[serde(default)]
     pub lighthouse: Option<Spanned<LighthouseOptions>>,
+    /// Options of `driver = "blob"`.
+    #[serde(default)]
+    pub blob: Option<Spanned<BlobOptions>>,
 }
 
 fn default_true() -> bool {
@@ -357,6 +393,15 @@ impl DeviceConfig {
     /// Options of the sim driver (defaults when the table is absent).
     pub fn sim_options(&self) -> SimOptions {
         self.sim
+            .as_ref()
+            .map(|s| s.get_ref().clone())
+            .unwrap_or_default()
+    }
+
+    /// Options of the blob camera driver (defaults, the simulated camera,
+    /// when the table is absent).
+    pub fn blob_options(&self) -> BlobOptions {
+        self.blob
             .as_ref()
             .map(|s| s.get_ref().clone())
             .unwrap_or_default()
@@ -385,6 +430,9 @@ impl DeviceConfig {
         if let Some(s) = &self.lighthouse {
             v.push((DriverKind::Lighthouse, s.span()));
         }
+        if let Some(s) = &self.blob {
+            v.push((DriverKind::Blob, s.span()));
+        }
         v
     }
 
@@ -410,6 +458,7 @@ impl DeviceConfig {
                     "needs a [devices.<id>.lighthouse] table (source = \"sim\", or a serial `port` and the photodiode `layout`)".into(),
                 ],
             },
+            DriverKind::Blob => self.blob_options().problems(),
             DriverKind::Exec => {
                 if self.command.is_none() {
                     vec!["driver = \"exec\" needs `command`".into()]
@@ -449,6 +498,14 @@ pub struct TargetConfig {
     /// difference, 0 < a ≤ 1 (1 = no smoothing).
     #[serde(default = "default_velocity_smoothing")]
     pub velocity_smoothing: f64,
+    /// The Madgwick orientation filter run on the target's MARG samples
+    /// (defaults when absent and the device sends MARG samples).
+    #[serde(default)]
+    pub madgwick: Option<MadgwickOptions>,
+    /// Smoothing of the target's poses (none when absent); the unfiltered
+    /// poses stay available on `<bus>/v1/pose/<target>/unfiltered`.
+    #[serde(default)]
+    pub filter: Option<FilterOptions>,
 }
 
 fn default_stale_periods() -> f64 {
@@ -477,6 +534,8 @@ struct LabDoc {
     targets: BTreeMap<String, TargetConfig>,
     #[serde(default)]
     outputs: OutputsSection,
+    #[serde(default)]
+    bridge: Option<BridgeSection>,
 }
 
 /// A device of a validated lab.
@@ -551,6 +610,8 @@ pub struct Lab {
     pub targets: Vec<Target>,
     /// `[outputs]`: the VRPN server and UDP senders `trackbus up` runs.
     pub outputs: OutputsSection,
+    /// `[bridge]`: the cross-host bridge `trackbus up` runs.
+    pub bridge: Option<BridgeSection>,
 }
 
 /// What is wrong with a lab file whose syntax is fine.
@@ -616,6 +677,14 @@ pub enum LabProblem {
         value: f64,
         /// The range.
         expected: &'static str,
+    },
+    /// A target's filter settings are not usable.
+    #[error("target {target:?}: {message}")]
+    Target {
+        /// The target.
+        target: String,
+        /// What is wrong.
+        message: String,
     },
     /// An `[outputs]` table is not usable.
     #[error("{message}")]
@@ -977,6 +1046,32 @@ impl Lab {
                     },
                 ));
             }
+            let filter_problems = config
+                .madgwick
+                .iter()
+                .flat_map(MadgwickOptions::problems)
+                .chain(config.filter.iter().flat_map(FilterOptions::problems));
+            if let Some(message) = filter_problems.into_iter().next() {
+                return Err(invalid(
+                    span,
+                    LabProblem::Target {
+                        target: name.clone(),
+                        message,
+                    },
+                ));
+            }
+            if config.madgwick.is_some() && !device.config.kind().may_send_marg() {
+                return Err(invalid(
+                    span,
+                    LabProblem::Target {
+                        target: name.clone(),
+                        message: format!(
+                            "has a madgwick table, but its device {dev:?} (driver {}) sends no MARG samples: use a marg device, a sim device with an [imu] table, or an exec driver",
+                            device.config.kind().as_str()
+                        ),
+                    },
+                ));
+            }
             if let Some(o) = &config.offset
                 && let Some(v) = o
                     .translation_m
@@ -1004,6 +1099,9 @@ impl Lab {
         if let Some((span, message)) = doc.outputs.problems(&names).into_iter().next() {
             return Err(invalid(Some(span), LabProblem::Output { message }));
         }
+        if let Some(message) = doc.bridge.iter().flat_map(|b| b.problems()).next() {
+            return Err(invalid(None, LabProblem::Output { message }));
+        }
 
         Ok(Self {
             path: path.map(Path::to_owned),
@@ -1014,6 +1112,7 @@ impl Lab {
             devices,
             targets,
             outputs: doc.outputs,
+            bridge: doc.bridge,
         })
     }
 
