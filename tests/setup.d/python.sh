@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The Python binding's tests need a virtual environment with maturin (builds
-# the extension module) and pytest, in target/py-venv. Quiet and quick when
+# the extension module) and pytest, in target/py-venv; the recording tests
+# read MCAP files with the Python mcap package and jsonschema (an
+# independent reader of what `trackbus record` writes). Quiet and quick when
 # they are there already; on a fresh Debian machine installs python3-venv
 # first (as root, no questions asked).
 set -euo pipefail
@@ -8,7 +10,7 @@ cd "$(dirname "$0")/../.."
 venv=target/py-venv
 py=${PYTHON:-python3}
 
-if [ -x "$venv/bin/python" ] && "$venv/bin/python" -c 'import maturin, pytest' 2>/dev/null; then
+if [ -x "$venv/bin/python" ] && "$venv/bin/python" -c 'import maturin, pytest, mcap, jsonschema' 2>/dev/null; then
     exit 0
 fi
 
@@ -25,6 +27,6 @@ if [ ! -x "$venv/bin/python" ]; then
     rm -rf "$venv"
     "$py" -m venv "$venv"
 fi
-echo "python: installing maturin and pytest into $venv"
+echo "python: installing maturin, pytest, mcap and jsonschema into $venv"
 "$venv/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip
-"$venv/bin/python" -m pip install -q --disable-pip-version-check 'maturin>=1.9,<2' 'pytest>=8'
+"$venv/bin/python" -m pip install -q --disable-pip-version-check 'maturin>=1.9,<2' 'pytest>=8' 'mcap>=1.2,<2' 'jsonschema>=4'

@@ -35,6 +35,11 @@ enum Command {
     Register(Box<command::register::RegisterArgs>),
     VrpnServe(command::vrpn_serve::Args),
     UdpOut(command::udp_out::Args),
+    Eval(command::eval::EvalArgs),
+    Record(command::record::RecordArgs),
+    Replay(command::replay::ReplayArgs),
+    Bridge(command::bridge::Args),
+    Filter(command::filter::FilterArgs),
 }
 
 fn main() -> ExitCode {
@@ -49,6 +54,11 @@ fn main() -> ExitCode {
         Command::Register(a) => command::register::run(*a),
         Command::VrpnServe(a) => command::vrpn_serve::run(a),
         Command::UdpOut(a) => command::udp_out::run(a),
+        Command::Eval(a) => command::eval::run(a),
+        Command::Record(a) => command::record::run(a).map(|()| ExitCode::SUCCESS),
+        Command::Replay(a) => command::replay::run(a).map(|()| ExitCode::SUCCESS),
+        Command::Bridge(a) => command::bridge::run(a),
+        Command::Filter(a) => command::filter::run_command(a).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

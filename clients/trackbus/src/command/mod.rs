@@ -1,7 +1,12 @@
 //! One module per subcommand.
 
+pub mod bridge;
+pub mod eval;
+pub mod filter;
 pub mod latency;
+pub mod record;
 pub mod register;
+pub mod replay;
 pub mod status;
 pub mod udp_out;
 pub mod up;
