@@ -173,8 +173,16 @@ mod tests {
 
     fn motion(t: f64) -> Isometry3<f64> {
         Isometry3::from_parts(
-            Translation3::new(0.2 * (1.3 * t).sin(), 0.1 * (0.7 * t).cos(), 0.5 + 0.05 * t.sin()),
-            UnitQuaternion::from_euler_angles(0.4 * (0.9 * t).sin(), 0.3 * (1.7 * t).cos(), 0.8 * t.sin()),
+            Translation3::new(
+                0.2 * (1.3 * t).sin(),
+                0.1 * (0.7 * t).cos(),
+                0.5 + 0.05 * t.sin(),
+            ),
+            UnitQuaternion::from_euler_angles(
+                0.4 * (0.9 * t).sin(),
+                0.3 * (1.7 * t).cos(),
+                0.8 * t.sin(),
+            ),
         )
     }
 
@@ -195,7 +203,13 @@ mod tests {
     fn a_clock_offset_is_undone_by_the_offset_option() {
         // The reference's clock runs 30 ms ahead.
         let offset = 30_000_000u64;
-        let reference = series("ref", |t| motion(t - 0.03), 1_000_000_000 + offset, 10_000_000, 500);
+        let reference = series(
+            "ref",
+            |t| motion(t - 0.03),
+            1_000_000_000 + offset,
+            10_000_000,
+            500,
+        );
         let measured = series("m", motion, 1_100_000_000, 10_000_000, 300);
         let (wrong, _) = errors_against(&measured, &reference, &AlignOptions::default());
         let (right, _) = errors_against(

@@ -62,10 +62,7 @@ pub enum HullError {
 
 /// The convex hull of `points`.
 pub fn convex_hull(points: &[[f64; 3]]) -> Result<Hull, HullError> {
-    if let Some(index) = points
-        .iter()
-        .position(|p| !p.iter().all(|v| v.is_finite()))
-    {
+    if let Some(index) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
         return Err(HullError::NotFinite { index });
     }
     if points.len() < 4 {
@@ -184,7 +181,11 @@ mod tests {
             ]);
         }
         let h = convex_hull(&pts).unwrap();
-        assert!((h.volume_m3 - lx * ly * lz).abs() < 1e-12, "{}", h.volume_m3);
+        assert!(
+            (h.volume_m3 - lx * ly * lz).abs() < 1e-12,
+            "{}",
+            h.volume_m3
+        );
         let area = 2.0 * (lx * ly + ly * lz + lx * lz);
         assert!((h.area_m2 - area).abs() < 1e-12, "{}", h.area_m2);
         assert_eq!(h.max_m, [lx, ly, lz]);
@@ -209,7 +210,11 @@ mod tests {
         let h = convex_hull(&pts).unwrap();
         let ball = 4.0 / 3.0 * std::f64::consts::PI * r * r * r;
         // Inscribed polyhedron: a little smaller than the ball.
-        assert!(h.volume_m3 < ball && h.volume_m3 > 0.99 * ball, "{} vs {ball}", h.volume_m3);
+        assert!(
+            h.volume_m3 < ball && h.volume_m3 > 0.99 * ball,
+            "{} vs {ball}",
+            h.volume_m3
+        );
     }
 
     #[test]
@@ -221,7 +226,10 @@ mod tests {
         let flat: Vec<[f64; 3]> = (0..100)
             .map(|i| [(i % 10) as f64, (i / 10) as f64, 0.0])
             .collect();
-        assert!(matches!(convex_hull(&flat), Err(HullError::Degenerate { .. })));
+        assert!(matches!(
+            convex_hull(&flat),
+            Err(HullError::Degenerate { .. })
+        ));
         let still = vec![[0.1, 0.2, 0.3]; 50];
         assert!(convex_hull(&still).is_err());
         let mut bad = flat.clone();

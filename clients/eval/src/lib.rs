@@ -16,11 +16,13 @@
 //! - [`plot`]: SVG and PNG plots; [`report`]: tables and JSON.
 
 pub mod align;
+pub mod evaluate;
 pub mod hull;
 pub mod latency;
 pub mod live;
 pub mod plot;
 pub mod rate;
+pub mod recorded;
 pub mod report;
 pub mod series;
 pub mod stats;

@@ -85,7 +85,11 @@ where
         .ok()?;
     let depth = iceoryx2::service::port_factory::PortFactory::static_config(&service)
         .subscriber_max_buffer_size();
-    service.subscriber_builder().buffer_size(depth).create().ok()
+    service
+        .subscriber_builder()
+        .buffer_size(depth)
+        .create()
+        .ok()
 }
 
 /// The names of the services on `bus` whose names start with `prefix`,
@@ -196,7 +200,8 @@ pub fn collect(
                     .entry(target.clone())
                     .or_insert_with(|| Series::new(format!("{target} (unfiltered)")));
                 if pose.state() == PoseState::Ok && pose.target.as_str() == target {
-                    let _ = series.push(pose.pos_m, pose.wxyz, Stamps::of_pose(header, now_nanos()));
+                    let _ =
+                        series.push(pose.pos_m, pose.wxyz, Stamps::of_pose(header, now_nanos()));
                 } else {
                     series.not_fresh += 1;
                 }

@@ -52,6 +52,9 @@ const AXIS_NAMES: [&str; 3] = ["x", "y", "z"];
 /// the screen).
 const TURN_NAMES: [&str; 3] = ["pitch (about x)", "yaw (about y)", "roll (about z)"];
 
+/// Values per axis, the y label and the names of the three lines.
+type Panel<'a> = (Vec<[f64; 3]>, &'a str, &'a [&'a str; 3]);
+
 type DrawResult<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
 
 /// Something that can be drawn on any backend.
@@ -65,11 +68,7 @@ fn register_font() {
     ONCE.call_once(|| {
         // The embedded font always parses; if it did not, text would be
         // missing from the plots but nothing else would break.
-        let _ = plotters::style::register_font(
-            FONT,
-            FontStyle::Normal,
-            dejavu::sans::regular(),
-        );
+        let _ = plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular());
     });
 }
 
@@ -131,7 +130,7 @@ impl Figure for ErrorOverTime<'_> {
         let root = root.titled(&self.title, (FONT, 26))?;
         let rows = root.split_evenly((2, 1));
         let t_end = self.errors.last().map_or(1.0, |e| e.t_s).max(1e-3);
-        let series: [(Vec<[f64; 3]>, &str, &[&str; 3]); 2] = [
+        let series: [Panel<'_>; 2] = [
             (
                 self.errors.iter().map(|e| (e.dp_m * 1e3).into()).collect(),
                 "position error [mm]",
@@ -232,7 +231,10 @@ fn histogram<DB: DrawingBackend>(
     let w = (range.1 - range.0) / bins as f64;
     chart.draw_series(counts.iter().enumerate().map(|(i, c)| {
         let x0 = range.0 + i as f64 * w;
-        Rectangle::new([(x0, 0.0), (x0 + w, f64::from(*c))], colour.mix(0.75).filled())
+        Rectangle::new(
+            [(x0, 0.0), (x0 + w, f64::from(*c))],
+            colour.mix(0.75).filled(),
+        )
     }))?;
     Ok(())
 }
@@ -305,14 +307,7 @@ impl Figure for LatencyHistograms<'_> {
                 .copied()
                 .unwrap_or(1.0)
                 .max(1e-3);
-            histogram(
-                area,
-                name,
-                "µs",
-                v,
-                (0.0, hi * 1.02),
-                AXIS_COLOURS[2],
-            )?;
+            histogram(area, name, "µs", v, (0.0, hi * 1.02), AXIS_COLOURS[2])?;
         }
         Ok(())
     }

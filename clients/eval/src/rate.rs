@@ -90,11 +90,19 @@ mod tests {
         // 1199 samples over 1199 periods (one lost in the middle), ± the jitter.
         let want = 1198.0 / (1199.0 * period * 1e-9);
         assert!((r.rate_hz - want).abs() < 0.01, "{}", r.rate_hz);
-        assert!((r.p50_interval_ms - 8.333).abs() < 0.1, "{}", r.p50_interval_ms);
+        assert!(
+            (r.p50_interval_ms - 8.333).abs() < 0.1,
+            "{}",
+            r.p50_interval_ms
+        );
         // Uniform ±0.5 ms on both ends of each interval: sd √2 · 1/√12 ms ≈ 0.41,
         // plus the one 16.7 ms gap.
         assert!(r.jitter_ms > 0.38 && r.jitter_ms < 0.55, "{}", r.jitter_ms);
-        assert!((r.max_interval_ms - 16.67).abs() < 1.1, "{}", r.max_interval_ms);
+        assert!(
+            (r.max_interval_ms - 16.67).abs() < 1.1,
+            "{}",
+            r.max_interval_ms
+        );
     }
 
     #[test]

@@ -267,14 +267,19 @@ mod tests {
         let t = table_rmse(Some(&acc(0.288, None)), Some(&acc(0.148, None)));
         let lines: Vec<&str> = t.lines().collect();
         assert!(lines[0].contains("Original") && lines[0].contains("Filtered"));
-        assert!(lines[2].starts_with("  X") && lines[2].contains("0.288") && lines[2].contains("0.148"));
+        assert!(
+            lines[2].starts_with("  X") && lines[2].contains("0.288") && lines[2].contains("0.148")
+        );
         assert!(lines[3].contains("0.576") && lines[3].contains("yaw"));
         assert!(lines[4].contains("0.864") && lines[4].contains("roll"));
     }
 
     #[test]
     fn trueness_shows_as_a_dash_without_a_reference() {
-        let t = table_accuracy(&[("static", &acc(0.361, Some(1.699))), ("mean", &acc(0.1, None))]);
+        let t = table_accuracy(&[
+            ("static", &acc(0.361, Some(1.699))),
+            ("mean", &acc(0.1, None)),
+        ]);
         assert!(t.contains("1.699") && t.contains("0.361"));
         assert!(t.lines().last().unwrap().contains('—'));
     }

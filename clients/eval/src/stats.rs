@@ -229,6 +229,7 @@ mod tests {
     /// A static target measured with known bias and Gaussian noise, as the
     /// sim models it: position noise `sigma_m` per axis, orientation noise a
     /// turn about a random axis by an angle of spread `sigma_deg`.
+    #[allow(clippy::too_many_arguments)]
     fn noisy_static(
         n: usize,
         truth_p: Vector3<f64>,
@@ -284,7 +285,9 @@ mod tests {
         let bias_m = Vector3::new(0.003, -0.004, 0.0); // 5 mm
         let bias_r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 2f64.to_radians());
         let (sigma_m, sigma_deg) = (0.0005, 0.2);
-        let s = noisy_static(20_000, truth_p, truth_r, bias_m, bias_r, sigma_m, sigma_deg, 1);
+        let s = noisy_static(
+            20_000, truth_p, truth_r, bias_m, bias_r, sigma_m, sigma_deg, 1,
+        );
         let a = accuracy(&errors_against_fixed(&s, &truth_p, &truth_r), true).unwrap();
         let p = a.position_m;
         close(p.trueness.unwrap(), 0.005, 0.02, "position trueness");
@@ -295,7 +298,12 @@ mod tests {
         for k in 0..3 {
             close(p.sd[k], sigma_m, 0.03, "position sd");
         }
-        close(p.precision, sigma_m * 3f64.sqrt(), 0.03, "position precision");
+        close(
+            p.precision,
+            sigma_m * 3f64.sqrt(),
+            0.03,
+            "position precision",
+        );
         close(
             p.rmse,
             (0.005f64.powi(2) + 3.0 * sigma_m * sigma_m).sqrt(),
@@ -354,16 +362,17 @@ mod tests {
             })
             .collect();
         let a = accuracy(&errors, true).unwrap();
-        assert!(a.position_m.precision > 2.5e-4, "{}", a.position_m.precision);
+        assert!(
+            a.position_m.precision > 2.5e-4,
+            "{}",
+            a.position_m.precision
+        );
         assert!(a.position_m.jitter < 1e-6, "{}", a.position_m.jitter);
         assert_eq!(a.orientation_deg.rmse, 0.0);
     }
 
     #[test]
     fn too_few_poses_are_refused() {
-        assert_eq!(
-            accuracy(&[], true),
-            Err(StatsError::TooFew { found: 0 })
-        );
+        assert_eq!(accuracy(&[], true), Err(StatsError::TooFew { found: 0 }));
     }
 }
