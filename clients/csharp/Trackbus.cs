@@ -3,7 +3,7 @@
 // Windows once built there). One file, no dependencies beyond the runtime.
 //
 // The structs below mirror clients/c/include/trackbus.h field for field
-// (LayoutKind.Sequential, blittable: scalars only), so a read copies 248
+// (LayoutKind.Sequential, blittable: scalars only), so a read copies 264
 // bytes and allocates nothing. The tests (clients/c/tests/csharp.rs) compile
 // this file with Mono's mcs and compare Marshal.SizeOf and every field
 // offset with the Rust library's.
@@ -85,6 +85,13 @@ namespace Trackbus
         public float interocular_m;
         public uint source_count;
         public uint clock;
+        /// <summary>Bridged poses only (else 0): when the origin host's bridge took it off its bus, this host's clock.</summary>
+        public ulong t_bridge_out_nanos;
+        /// <summary>Bridged poses only (else 0): when this host's bridge published it; the network hop is in - out.</summary>
+        public ulong t_bridge_in_nanos;
+
+        /// <summary>The pose came over the network through a bridge.</summary>
+        public bool Bridged { get { return t_bridge_in_nanos != 0; } }
 
         /// <summary>The state as an enum.</summary>
         public PoseState State { get { return (PoseState)state; } }
@@ -125,7 +132,7 @@ namespace Trackbus
         public const string Library = "trackbus_c";
 
         /// <summary>The ABI this file was written for; see <see cref="trackbus_abi_version"/>.</summary>
-        public const uint AbiVersion = 1;
+        public const uint AbiVersion = 2;
 
         [DllImport(Library)] public static extern uint trackbus_abi_version();
         [DllImport(Library)] public static extern ulong trackbus_now_nanos();

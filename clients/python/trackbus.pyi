@@ -237,7 +237,12 @@ class _Pose:
     @property
     def stamps(self) -> list[Tuple[str, int]]:
         """Every stamp by stage, in order: sample, driver_read, publish,
-        fusion_in, fusion_out (ns; `dict(r.stamps)` for a dict)."""
+        fusion_in, fusion_out, and for a pose that came over the network
+        bridge_out, bridge_in (ns; `dict(r.stamps)` for a dict)."""
+    @property
+    def bridged(self) -> bool:
+        """True when the pose came over the network through `trackbus
+        bridge` (its stamps converted from the origin host's clock)."""
     def matrix(self) -> Matrix4:
         """The pose as a 4x4 matrix display <- target, row-major (OpenGL
         wants the transpose, column-major)."""

@@ -79,6 +79,13 @@ impl BusName {
         self.service(&format!("pose/{}", checked(target)?))
     }
 
+    /// `<bus>/v1/pose/<target>/unfiltered`: the latest pose of a target with
+    /// a smoothing filter, before the filter (same payload and header as the
+    /// pose service), so an evaluation can compare before and after.
+    pub fn unfiltered_pose_service(&self, target: &Name) -> Result<ServiceName, NameError> {
+        self.service(&format!("pose/{}/unfiltered", checked(target)?))
+    }
+
     /// `<bus>/v1/slot/<target>`: the latest-value slot of one target (see
     /// [`crate::slot`]).
     pub fn pose_slot_service(&self, target: &Name) -> Result<ServiceName, NameError> {
@@ -111,6 +118,32 @@ impl BusName {
     /// The prefix of every frames service of this bus, `<bus>/v1/frames/`.
     pub fn frames_prefix(&self) -> String {
         format!("{}/{LAYOUT_VERSION}/frames/", self.0)
+    }
+
+    /// `<bus>/v1/bridge/<name>`: the latest [`crate::BridgeStatus`] of one
+    /// cross-host bridge.
+    pub fn bridge_status_service(&self, name: &Name) -> Result<ServiceName, NameError> {
+        self.service(&format!("bridge/{}", checked(name)?))
+    }
+
+    /// The prefix of every bridge status service of this bus,
+    /// `<bus>/v1/bridge/`.
+    pub fn bridge_prefix(&self) -> String {
+        format!("{}/{LAYOUT_VERSION}/bridge/", self.0)
+    }
+
+    /// `<bus>/v1/import/<target>`: an event service whose single notifier
+    /// slot the bridge importing `target` holds, so a second bridge
+    /// importing the same target is refused (a crashed holder's slot is
+    /// freed by iceoryx2's dead-node cleanup).
+    pub fn import_owner_service(&self, target: &Name) -> Result<ServiceName, NameError> {
+        self.service(&format!("import/{}", checked(target)?))
+    }
+
+    /// `<bus>/v1/driver/<device>`: the latest [`crate::DriverReport`] of a
+    /// device's driver (its newest warning or error).
+    pub fn driver_report_service(&self, device: &Name) -> Result<ServiceName, NameError> {
+        self.service(&format!("driver/{}", checked(device)?))
     }
 
     /// `<bus>/v1/truth/<device>`: ground truth published by a simulated device.

@@ -32,6 +32,23 @@ pub struct ClockDomain(pub u32);
 impl ClockDomain {
     /// This host's `CLOCK_MONOTONIC`.
     pub const LOCAL: ClockDomain = ClockDomain(0);
+
+    /// The domain of the host named `host` as bridges name it: a 32-bit
+    /// FNV-1a hash of the name, never 0 (`LOCAL`). Every bridge computes
+    /// the same domain for the same host name.
+    pub fn of_host(host: &str) -> ClockDomain {
+        let mut h: u32 = 0x811c_9dc5;
+        for b in host.as_bytes() {
+            h ^= u32::from(*b);
+            h = h.wrapping_mul(0x0100_0193);
+        }
+        ClockDomain(if h == 0 { 1 } else { h })
+    }
+
+    /// True for stamps that came from another host (through a bridge).
+    pub fn is_remote(self) -> bool {
+        self.0 != 0
+    }
 }
 
 /// Nanoseconds between two stamps, saturating at zero when `later` is not later.

@@ -24,8 +24,10 @@
 //! | `B/v1/poses` | pub-sub queue of every pose (+ event) | [`PoseHeader`] + [`Pose`] |
 //! | `B/v1/status` | pub-sub latest value | [`BusStatus`] |
 //! | `B/v1/frames/<renderer>` | pub-sub queue, one per renderer | [`FrameReport`] |
+//! | `B/v1/bridge/<name>` | pub-sub latest value | [`BridgeStatus`] |
 //! | `B/v1/truth/<device>` | pub-sub queue (simulated devices only) | [`RawHeader`] + [`RawSample`] |
 
+pub mod bridge;
 pub mod bus;
 pub mod clock;
 pub mod convert;
@@ -37,6 +39,10 @@ pub mod raw;
 pub mod slot;
 pub mod status;
 
+pub use bridge::{
+    BRIDGE_ROLE_RENDER, BRIDGE_ROLE_TRACKING, BRIDGED_EXPORTING, BRIDGED_IMPORTING, BRIDGED_REFUSED,
+    BRIDGED_WAITING, BridgeStatus, BridgedTarget, MAX_BRIDGE_PEERS, MAX_BRIDGE_TARGETS, PeerClock,
+};
 pub use bus::{BUS_ENV, BusName, DEFAULT_BUS, LAYOUT_VERSION};
 pub use clock::{ClockDomain, elapsed_nanos, now_nanos};
 pub use convert::{InvalidMeasurement, UNIT_QUATERNION_TOLERANCE};
@@ -49,6 +55,6 @@ pub use raw::{
 };
 pub use slot::{PoseSlot, SlotRead};
 pub use status::{
-    BusStatus, DeviceState, DeviceStatus, MAX_DEVICES, MAX_TARGETS, RejectReason,
-    TARGET_SENSOR_SILENT, TARGET_UNREGISTERED, TargetStatus,
+    BusStatus, DeviceState, DeviceStatus, DriverReport, MAX_DEVICES, MAX_TARGETS, REPORT_MESSAGE,
+    RejectReason, TARGET_SENSOR_SILENT, TARGET_UNREGISTERED, TargetStatus,
 };

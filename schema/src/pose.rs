@@ -30,9 +30,17 @@ pub struct SourceRef {
 /// Stamps of every stage a pose passed: the iceoryx2 user header of the pose
 /// services. The `t_sample`, `t_read`, `t_publish` and `transit` stamps are
 /// those of the newest source sample (`sources[0]`).
+///
+/// A pose that came over the network from another host (through
+/// `trackbus bridge`) has every stamp converted into this host's clock, its
+/// origin's [`crate::ClockDomain`] in `clock` (never `LOCAL`), and the hop as
+/// its own stage: `t_bridge_out_nanos` (the exporting bridge took it off the
+/// origin's bus) and `t_bridge_in_nanos` (the importing bridge published it
+/// here); both are 0 for a pose of this host's own fusion service
+/// ([`PoseHeader::is_bridged`]).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("trackbus::PoseHeader/v1")]
+#[type_name("trackbus::PoseHeader/v2")]
 pub struct PoseHeader {
     /// Per-target sequence number within one fusion session.
     pub seq: u64,
@@ -54,11 +62,19 @@ pub struct PoseHeader {
     pub sources: [SourceRef; MAX_POSE_SOURCES],
     /// How many entries of `sources` are used.
     pub source_count: u32,
-    /// [`crate::ClockDomain`] of every stamp above.
+    /// [`crate::ClockDomain`] the stamps came from: `LOCAL` (0) for a pose
+    /// of this host's fusion service; for a bridged pose the origin host's
+    /// domain (the stamps are already converted into this host's clock).
     pub clock: u32,
+    /// When the exporting bridge on the origin host took the pose off its
+    /// bus (converted into this host's clock); 0 unless bridged.
+    pub t_bridge_out_nanos: u64,
+    /// When the importing bridge published the pose on this bus; 0 unless
+    /// bridged.
+    pub t_bridge_in_nanos: u64,
 }
 
-const _: () = assert!(core::mem::size_of::<PoseHeader>() == 296);
+const _: () = assert!(core::mem::size_of::<PoseHeader>() == 312);
 
 impl Default for PoseHeader {
     fn default() -> Self {
@@ -74,6 +90,8 @@ impl Default for PoseHeader {
             sources: [SourceRef::default(); MAX_POSE_SOURCES],
             source_count: 0,
             clock: 0,
+            t_bridge_out_nanos: 0,
+            t_bridge_in_nanos: 0,
         }
     }
 }
@@ -83,6 +101,19 @@ impl PoseHeader {
     pub fn used_sources(&self) -> &[SourceRef] {
         let n = usize::try_from(self.source_count).unwrap_or(usize::MAX);
         &self.sources[..n.min(MAX_POSE_SOURCES)]
+    }
+
+    /// True when the pose came over the network through a bridge (its
+    /// stamps were converted from another host's clock).
+    pub fn is_bridged(&self) -> bool {
+        self.t_bridge_in_nanos != 0
+    }
+
+    /// The network hop: origin bridge out → this host's bridge in, ns
+    /// (this host's clock); `None` unless bridged.
+    pub fn hop_nanos(&self) -> Option<u64> {
+        self.is_bridged()
+            .then(|| self.t_bridge_in_nanos.saturating_sub(self.t_bridge_out_nanos))
     }
 }
 

@@ -38,7 +38,7 @@ pub use frames::*;
 /// an enum of the header changes incompatibly; check
 /// `trackbus_abi_version() == TRACKBUS_ABI_VERSION` at start-up to catch a
 /// program built against one header and run with another library.
-pub const TRACKBUS_ABI_VERSION: u32 = 1;
+pub const TRACKBUS_ABI_VERSION: u32 = 2;
 
 /// What a call returns. `TRACKBUS_OK` is 0; on any other value
 /// `trackbus_last_error_message()` says what happened, in words.
@@ -170,11 +170,21 @@ pub struct TrackbusPose {
     pub interocular_m: f32,
     /// How many source samples the pose was computed from.
     pub source_count: u32,
-    /// The clock domain of the stamps (0: this host's CLOCK_MONOTONIC).
+    /// The clock domain the stamps came from: 0 for a pose of this host's
+    /// fusion service; for a pose that came over the network through a
+    /// bridge the origin host's domain (its stamps are already converted
+    /// into this host's CLOCK_MONOTONIC).
     pub clock: u32,
+    /// When the exporting bridge on the origin host took the pose off its
+    /// bus (this host's clock); 0 unless the pose came over the network.
+    pub t_bridge_out_nanos: u64,
+    /// When the importing bridge published the pose on this bus; 0 unless
+    /// the pose came over the network (the network hop is
+    /// `t_bridge_in_nanos - t_bridge_out_nanos`).
+    pub t_bridge_in_nanos: u64,
 }
 
-const _: () = assert!(size_of::<TrackbusPose>() == 248);
+const _: () = assert!(size_of::<TrackbusPose>() == 264);
 
 /// Eye positions in the display frame, metres.
 #[repr(C)]
@@ -378,6 +388,8 @@ fn fill(out: &mut TrackbusPose, r: &PoseReading) {
         interocular_m: p.interocular_m,
         source_count: h.source_count,
         clock: h.clock,
+        t_bridge_out_nanos: h.t_bridge_out_nanos,
+        t_bridge_in_nanos: h.t_bridge_in_nanos,
     };
 }
 

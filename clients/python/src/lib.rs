@@ -389,13 +389,25 @@ macro_rules! pose_class {
             #[getter]
             fn stamps(&self) -> Vec<(&'static str, u64)> {
                 let h = self.header();
-                vec![
+                let mut v = vec![
                     ("sample", h.t_sample_nanos),
                     ("driver_read", h.t_read_nanos),
                     ("publish", h.t_publish_nanos),
                     ("fusion_in", h.t_fusion_in_nanos),
                     ("fusion_out", h.t_fusion_out_nanos),
-                ]
+                ];
+                // A pose that came over the network: the hop is a stage.
+                if h.is_bridged() {
+                    v.push(("bridge_out", h.t_bridge_out_nanos));
+                    v.push(("bridge_in", h.t_bridge_in_nanos));
+                }
+                v
+            }
+            /// True when the pose came over the network through a bridge
+            /// (its stamps converted from the origin host's clock).
+            #[getter]
+            fn bridged(&self) -> bool {
+                self.header().is_bridged()
             }
             /// The pose as a 4×4 matrix display ← target, row-major (nested
             /// tuples; `numpy.array(m)` gives the array).

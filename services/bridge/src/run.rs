@@ -1,0 +1,1364 @@
+//! The running bridge: a zenoh session, a clock responder and estimator, and
+//! one thread per direction (iceoryx2 ports are not `Send`: every thread
+//! makes its own node and ports).
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+use iceoryx2::node::Node;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::{ServiceName, ipc};
+use iceoryx2::service::port_factory::PortFactory as _;
+use trackbus_schema::{
+    BRIDGE_ROLE_RENDER, BRIDGE_ROLE_TRACKING, BRIDGED_EXPORTING, BRIDGED_IMPORTING,
+    BRIDGED_REFUSED, BRIDGED_WAITING, BridgeStatus, BridgedTarget, BusName, BusStatus, ClockDomain,
+    MAX_BRIDGE_PEERS, MAX_BRIDGE_TARGETS, Name, PeerClock, Pose, PoseHeader, PoseSlot, PoseState,
+    RawHeader, RawSample, UNIT_QUATERNION_TOLERANCE, now_nanos, slot,
+};
+use trackbus_support::{Shutdown, join};
+use zenoh::Wait;
+
+use crate::clock::{ClockFilter, Estimate, Exchange, to_local};
+use crate::wire::{self, Header, Kind};
+
+/// Which side of the link this bridge is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Role {
+    /// The tracking host: exports poses and status, takes remote drivers'
+    /// samples into the local raw queue.
+    Tracking,
+    /// A render node: imports poses, sends local drivers' samples out.
+    Render,
+}
+
+impl Role {
+    fn code(self) -> u32 {
+        match self {
+            Self::Tracking => BRIDGE_ROLE_TRACKING,
+            Self::Render => BRIDGE_ROLE_RENDER,
+        }
+    }
+}
+
+/// Everything a bridge needs to run.
+#[derive(Debug, Clone)]
+pub struct BridgeConfig {
+    /// The local bus.
+    pub bus: BusName,
+    /// Name of this host: its clock domain and the name of its status
+    /// service `<bus>/v1/bridge/<host>`.
+    pub host: Name,
+    /// Tracking host or render node.
+    pub role: Role,
+    /// zenoh endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// zenoh endpoints to connect to.
+    pub connect: Vec<String>,
+    /// Key prefix of every message, e.g. `trackbus/lab`.
+    pub key_prefix: String,
+    /// Targets to export (tracking) or import (render); `None`: all.
+    pub targets: Option<Vec<Name>>,
+    /// Devices whose raw samples are taken in (tracking) or sent (render).
+    pub devices: Vec<Name>,
+    /// Renderers a bridged target has room for.
+    pub max_readers: usize,
+    /// Limits raw samples are checked against (the fusion service's).
+    pub limits: trackbus_fusion::service::Limits,
+    /// How often the clock is exchanged with every peer.
+    pub clock_every: Duration,
+    /// A zenoh configuration file (json5) to start from: access control,
+    /// TLS, authentication (docs/bridge.md); the endpoints above replace its
+    /// own.
+    pub zenoh_config: Option<std::path::PathBuf>,
+    /// TEST ONLY: pretend this host's clock is this far ahead of
+    /// CLOCK_MONOTONIC (simulates a second machine on one machine).
+    pub test_clock_offset_nanos: i64,
+}
+
+/// Why the bridge cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    /// zenoh refused the configuration or could not open its session.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// An iceoryx2 service or port could not be made.
+    #[error("{service}: {detail}")]
+    Bus {
+        /// The service.
+        service: String,
+        /// What went wrong.
+        detail: String,
+    },
+    /// A name could not be made.
+    #[error(transparent)]
+    Name(#[from] trackbus_schema::NameError),
+    /// Joining the bus failed.
+    #[error(transparent)]
+    Join(#[from] trackbus_support::publish::JoinError),
+    /// A worker thread failed.
+    #[error("{0}")]
+    Worker(String),
+}
+
+fn zerr(e: impl std::fmt::Display) -> BridgeError {
+    BridgeError::Zenoh(e.to_string())
+}
+
+fn bus_err(service: &ServiceName, e: impl std::fmt::Debug) -> BridgeError {
+    BridgeError::Bus {
+        service: service.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// A peer silent this long is forgotten as the origin of a target, so
+/// another may take over.
+const ORIGIN_TIMEOUT_NANOS: u64 = 1_000_000_000;
+/// Exchanges the clock filter keeps.
+const CLOCK_WINDOW: usize = 32;
+/// The clock filter forgets exchanges older than this.
+const CLOCK_MAX_AGE_NANOS: u64 = 30_000_000_000;
+/// Most a pose's stamp may be ahead of the time it was sent, ns.
+const MAX_AHEAD_NANOS: u64 = 1_000_000_000;
+/// Most a fresh pose may be older than the time it was sent, ns.
+const MAX_FRESH_AGE_NANOS: u64 = 10_000_000_000;
+/// A message sent longer ago than this (after conversion) is refused.
+const MAX_DELIVERY_NANOS: u64 = 10_000_000_000;
+/// Farthest position any bridged pose may have, metres.
+const MAX_POSITION_M: f64 = 10_000.0;
+/// Longest `stale_after_nanos` a bridged pose may carry.
+const MAX_STALE_AFTER_NANOS: u64 = 60_000_000_000;
+
+/// What every thread counts, and the peers' clocks.
+#[derive(Debug, Default)]
+struct State {
+    received: u64,
+    sent: u64,
+    malformed: u64,
+    refused: u64,
+    unsynced: u64,
+    publish_errors: u64,
+    raw_in: u64,
+    raw_out: u64,
+    peers: HashMap<u32, Peer>,
+    targets: Vec<BridgedTarget>,
+}
+
+#[derive(Debug)]
+struct Peer {
+    host: Name,
+    filter: ClockFilter,
+    estimate: Option<Estimate>,
+    session: u64,
+    t_last: u64,
+}
+
+impl State {
+    fn target(&mut self, name: Name) -> Option<&mut BridgedTarget> {
+        if let Some(i) = self.targets.iter().position(|t| t.target == name) {
+            return self.targets.get_mut(i);
+        }
+        if self.targets.len() >= MAX_BRIDGE_TARGETS {
+            return None;
+        }
+        self.targets.push(BridgedTarget {
+            target: name,
+            ..BridgedTarget::default()
+        });
+        self.targets.last_mut()
+    }
+
+    fn offset_of(&self, domain: u32) -> Option<i64> {
+        self.peers
+            .get(&domain)
+            .and_then(|p| p.estimate)
+            .map(|e| e.offset_nanos)
+    }
+
+    fn seen(&mut self, domain: u32, session: u64, now: u64) {
+        let p = self.peers.entry(domain).or_insert_with(|| Peer {
+            host: Name::EMPTY,
+            filter: ClockFilter::new(CLOCK_WINDOW, CLOCK_MAX_AGE_NANOS),
+            estimate: None,
+            session,
+            t_last: now,
+        });
+        p.session = session;
+        p.t_last = now;
+    }
+}
+
+/// This bridge's identity and clock, shared by its threads.
+#[derive(Debug)]
+struct Ctx {
+    cfg: BridgeConfig,
+    domain: u32,
+    session: u64,
+    state: Mutex<State>,
+    shutdown: Shutdown,
+}
+
+impl Ctx {
+    fn state(&self) -> MutexGuard<'_, State> {
+        // A panicking worker poisons the lock; the counters stay usable.
+        self.state
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// This host's clock as the network sees it (CLOCK_MONOTONIC plus the
+    /// test offset, normally 0).
+    fn wire_now(&self) -> u64 {
+        self.out_stamp(now_nanos())
+    }
+
+    /// A bus stamp in this host's clock as the network sees it.
+    fn out_stamp(&self, s: u64) -> u64 {
+        if s == 0 {
+            return 0;
+        }
+        let v = i128::from(s) + i128::from(self.cfg.test_clock_offset_nanos);
+        u64::try_from(v.max(1)).unwrap_or(u64::MAX)
+    }
+
+    /// A peer stamp, `offset` = peer − this host as the network sees it,
+    /// in this bus's clock.
+    fn in_stamp(&self, r: u64, offset: i64) -> u64 {
+        to_local(
+            r,
+            offset.saturating_add(self.cfg.test_clock_offset_nanos),
+        )
+    }
+
+    fn header(&self, kind: Kind) -> Header {
+        Header {
+            kind,
+            domain: self.domain,
+            session: self.session,
+            t_send_nanos: self.wire_now(),
+        }
+    }
+
+    fn key(&self, rest: &str) -> String {
+        format!("{}/{rest}", self.cfg.key_prefix)
+    }
+
+    fn wants_target(&self, t: &Name) -> bool {
+        self.cfg.targets.as_ref().is_none_or(|l| l.contains(t))
+    }
+}
+
+/// The zenoh configuration of a bridge: peer mode, no multicast scouting
+/// (peers are named by endpoints), only the given endpoints.
+pub fn zenoh_config(
+    base: Option<&std::path::Path>,
+    listen: &[String],
+    connect: &[String],
+) -> Result<zenoh::Config, BridgeError> {
+    let mut c = match base {
+        Some(p) => zenoh::Config::from_file(p)
+            .map_err(|e| BridgeError::Zenoh(format!("{}: {e}", p.display())))?,
+        None => zenoh::Config::default(),
+    };
+    let list = |v: &[String]| serde_json::to_string(v).map_err(zerr);
+    c.insert_json5("mode", "\"peer\"").map_err(zerr)?;
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .map_err(zerr)?;
+    c.insert_json5("listen/endpoints", &list(listen)?)
+        .map_err(zerr)?;
+    c.insert_json5("connect/endpoints", &list(connect)?)
+        .map_err(zerr)?;
+    // Keep retrying a peer that is not up yet or went away.
+    c.insert_json5("connect/timeout_ms", "-1").map_err(zerr)?;
+    c.insert_json5("connect/exit_on_failure", "false")
+        .map_err(zerr)?;
+    c.insert_json5("listen/exit_on_failure", "true")
+        .map_err(zerr)?;
+    Ok(c)
+}
+
+/// Runs the bridge until `shutdown`.
+pub fn run(cfg: BridgeConfig, shutdown: &Shutdown) -> Result<(), BridgeError> {
+    let session = zenoh::open(zenoh_config(
+        cfg.zenoh_config.as_deref(),
+        &cfg.listen,
+        &cfg.connect,
+    )?)
+        .wait()
+        .map_err(zerr)?;
+    let domain = ClockDomain::of_host(cfg.host.as_str()).0;
+    let ctx = Arc::new(Ctx {
+        domain,
+        session: now_nanos() ^ (u64::from(std::process::id()) << 40),
+        state: Mutex::new(State::default()),
+        shutdown: shutdown.clone(),
+        cfg,
+    });
+    tracing::info!(
+        bus = %ctx.cfg.bus,
+        host = %ctx.cfg.host,
+        domain = format_args!("{:08x}", domain),
+        role = ?ctx.cfg.role,
+        listen = ?ctx.cfg.listen,
+        connect = ?ctx.cfg.connect,
+        prefix = %ctx.cfg.key_prefix,
+        "bridge running"
+    );
+    if ctx.cfg.test_clock_offset_nanos != 0 {
+        tracing::warn!(
+            offset_ns = ctx.cfg.test_clock_offset_nanos,
+            "TEST ONLY: this bridge shifts its clock (--test-clock-offset-ms)"
+        );
+    }
+
+    let _responder = clock_responder(&ctx, &session)?;
+    let mut workers: Vec<(&'static str, std::thread::JoinHandle<Result<(), BridgeError>>)> =
+        Vec::new();
+    let spawn = |name: &'static str,
+                 f: fn(Arc<Ctx>, zenoh::Session) -> Result<(), BridgeError>| {
+        let (c, s) = (ctx.clone(), session.clone());
+        std::thread::Builder::new()
+            .name(format!("bridge-{name}"))
+            .spawn(move || {
+                let r = f(c.clone(), s);
+                if r.is_err() {
+                    c.shutdown.trigger();
+                }
+                r
+            })
+            .map(|h| (name, h))
+            .map_err(|e| BridgeError::Worker(format!("cannot start the {name} thread: {e}")))
+    };
+    workers.push(spawn("clock", clock_client)?);
+    match ctx.cfg.role {
+        Role::Tracking => {
+            workers.push(spawn("poses-out", poses_out)?);
+            if !ctx.cfg.devices.is_empty() {
+                workers.push(spawn("raw-in", raw_in)?);
+            }
+        }
+        Role::Render => {
+            workers.push(spawn("poses-in", poses_in)?);
+            if !ctx.cfg.devices.is_empty() {
+                workers.push(spawn("raw-out", raw_out)?);
+            }
+        }
+    }
+
+    let result = status_loop(&ctx);
+    shutdown.trigger();
+    let mut first_err = result.err();
+    for (name, h) in workers {
+        match h.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                tracing::error!(thread = name, "{e}");
+                first_err.get_or_insert(e);
+            }
+            Err(_) => {
+                first_err.get_or_insert(BridgeError::Worker(format!("the {name} thread panicked")));
+            }
+        }
+    }
+    let _ = session.close().wait();
+    let s = ctx.state();
+    tracing::info!(
+        received = s.received,
+        sent = s.sent,
+        malformed = s.malformed,
+        refused = s.refused,
+        unsynced = s.unsynced,
+        "bridge stopped"
+    );
+    drop(s);
+    first_err.map_or(Ok(()), Err)
+}
+
+/// Answers clock requests on `<prefix>/clock/<host>`, stamping `t2` on
+/// arrival and `t3` just before the reply, inside zenoh's own thread.
+fn clock_responder(
+    ctx: &Arc<Ctx>,
+    session: &zenoh::Session,
+) -> Result<zenoh::query::Queryable<()>, BridgeError> {
+    let c = ctx.clone();
+    session
+        .declare_queryable(ctx.key(&format!("clock/{}", ctx.cfg.host)))
+        .allowed_origin(zenoh::sample::Locality::Remote)
+        .callback(move |query| {
+            let t2 = c.wire_now();
+            let Some(payload) = query.payload() else {
+                c.state().malformed += 1;
+                return;
+            };
+            let bytes = payload.to_bytes();
+            let t1 = match wire::decode(&bytes) {
+                Ok((h, body)) if h.kind == Kind::ClockRequest && h.domain != c.domain => {
+                    wire::clock_request_body(body)
+                }
+                // Our own request (a second bridge of this host name).
+                Ok((h, _)) if h.kind == Kind::ClockRequest => return,
+                Ok(_) => {
+                    c.state().refused += 1;
+                    return;
+                }
+                Err(_) => {
+                    c.state().malformed += 1;
+                    return;
+                }
+            };
+            let mut out = Vec::with_capacity(wire::HEADER_BYTES + 56);
+            let h = c.header(Kind::ClockReply);
+            let t3 = c.wire_now();
+            wire::encode_clock_reply(&mut out, &h, [t1, t2, t3], &c.cfg.host);
+            let _ = query.reply(query.key_expr().clone(), out).wait();
+        })
+        .wait()
+        .map_err(zerr)
+}
+
+/// Exchanges stamps with every peer every `clock_every`.
+fn clock_client(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
+    let key = ctx.key("clock/*");
+    let mut req = Vec::with_capacity(wire::HEADER_BYTES + 8);
+    while !ctx.shutdown.requested() {
+        let h = ctx.header(Kind::ClockRequest);
+        wire::encode_clock_request(&mut req, &h, h.t_send_nanos);
+        let c = ctx.clone();
+        let sent = session
+            .get(&key)
+            .payload(req.clone())
+            .timeout(ctx.cfg.clock_every.max(Duration::from_millis(100)))
+            .callback(move |reply| {
+                let t4 = c.wire_now();
+                let Ok(sample) = reply.result() else { return };
+                let bytes = sample.payload().to_bytes();
+                match wire::decode(&bytes) {
+                    Ok((h, body)) if h.kind == Kind::ClockReply && h.domain != c.domain => {
+                        let ([t1, t2, t3], host) = wire::clock_reply_body(body);
+                        let Some(e) = Exchange::of(t1, t2, t3, t4) else {
+                            c.state().refused += 1;
+                            return;
+                        };
+                        let mut s = c.state();
+                        s.seen(h.domain, h.session, now_nanos());
+                        if let Some(p) = s.peers.get_mut(&h.domain) {
+                            if host.as_str().is_empty() {
+                                return;
+                            }
+                            p.host = host;
+                            p.filter.add(e);
+                            p.estimate = p.filter.estimate(e.t_local_nanos);
+                        }
+                    }
+                    Ok((h, _)) if h.kind == Kind::ClockReply => {}
+                    Ok(_) => c.state().refused += 1,
+                    Err(_) => c.state().malformed += 1,
+                }
+            })
+            .allowed_destination(zenoh::sample::Locality::Remote)
+            .wait();
+        if let Err(e) = sent {
+            tracing::debug!("clock request failed: {e}");
+        }
+        ctx.shutdown.sleep(ctx.cfg.clock_every);
+    }
+    Ok(())
+}
+
+/// Publishes this bridge's [`BridgeStatus`] every 200 ms until shutdown.
+fn status_loop(ctx: &Arc<Ctx>) -> Result<(), BridgeError> {
+    let node = join::<ipc::Service>(&ctx.cfg.bus, &format!("bridge/{}", ctx.cfg.host))?;
+    let name = ctx.cfg.bus.bridge_status_service(&ctx.cfg.host)?;
+    let service = node
+        .service_builder(&name)
+        .publish_subscribe::<BridgeStatus>()
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .enable_safe_overflow(true)
+        .max_publishers(2)
+        .max_subscribers(16)
+        .open_or_create()
+        .map_err(|e| bus_err(&name, e))?;
+    let publisher = service
+        .publisher_builder()
+        .create()
+        .map_err(|e| bus_err(&name, e))?;
+    let mut next_log = now_nanos() + 10_000_000_000;
+    while ctx.shutdown.sleep(Duration::from_millis(200)) {
+        let now = now_nanos();
+        let snapshot = {
+            let mut s = ctx.state();
+            let mut out = BridgeStatus::empty();
+            out.t_nanos = now;
+            out.session = ctx.session;
+            out.received = s.received;
+            out.sent = s.sent;
+            out.malformed = s.malformed;
+            out.refused = s.refused;
+            out.unsynced = s.unsynced;
+            out.publish_errors = s.publish_errors;
+            out.raw_in = s.raw_in;
+            out.raw_out = s.raw_out;
+            out.pid = std::process::id();
+            out.role = ctx.cfg.role.code();
+            out.domain = ctx.domain;
+            let mut peers: Vec<(&u32, &mut Peer)> = s.peers.iter_mut().collect();
+            peers.sort_by_key(|(d, _)| **d);
+            for (i, (d, p)) in peers.into_iter().take(MAX_BRIDGE_PEERS).enumerate() {
+                p.estimate = p.filter.estimate(now).or(p.estimate);
+                out.peers[i] = PeerClock {
+                    host: p.host,
+                    domain: *d,
+                    synced: u32::from(p.estimate.is_some()),
+                    offset_nanos: p.estimate.map_or(0, |e| e.offset_nanos),
+                    uncertainty_nanos: p.estimate.map_or(0, |e| e.uncertainty_nanos),
+                    rtt_nanos: p.estimate.map_or(0, |e| e.rtt_nanos),
+                    exchanges: p.filter.exchanges,
+                    t_last_nanos: p.t_last,
+                    session: p.session,
+                };
+                out.peer_count = i as u32 + 1;
+            }
+            for (i, t) in s.targets.iter().take(MAX_BRIDGE_TARGETS).enumerate() {
+                out.targets[i] = *t;
+                out.target_count = i as u32 + 1;
+            }
+            out
+        };
+        match publisher.loan_uninit() {
+            Ok(sample) => {
+                let _ = sample.write_payload(snapshot).send();
+            }
+            Err(e) => tracing::debug!("cannot publish the bridge status: {e:?}"),
+        }
+        if now >= next_log {
+            next_log = now + 10_000_000_000;
+            let p = snapshot.peers();
+            tracing::info!(
+                received = snapshot.received,
+                sent = snapshot.sent,
+                malformed = snapshot.malformed,
+                refused = snapshot.refused,
+                unsynced = snapshot.unsynced,
+                peers = p.len(),
+                offset_us = p.first().map_or(0.0, |p| p.offset_nanos as f64 / 1e3),
+                uncertainty_us = p.first().map_or(0.0, |p| p.uncertainty_nanos as f64 / 1e3),
+                "bridge"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A zenoh publisher per key, made on first use; express (no batching):
+/// latency over throughput.
+struct Publishers {
+    session: zenoh::Session,
+    by_key: HashMap<String, zenoh::pubsub::Publisher<'static>>,
+}
+
+impl Publishers {
+    fn put(&mut self, key: String, bytes: &[u8]) -> bool {
+        if !self.by_key.contains_key(&key) {
+            match self
+                .session
+                .declare_publisher(key.clone())
+                .express(true)
+                .wait()
+            {
+                Ok(p) => {
+                    self.by_key.insert(key.clone(), p);
+                }
+                Err(e) => {
+                    tracing::warn!(key, "cannot declare a zenoh publisher: {e}");
+                    return false;
+                }
+            }
+        }
+        self.by_key
+            .get(&key)
+            .is_some_and(|p| p.put(bytes.to_vec()).wait().is_ok())
+    }
+}
+
+/// Tracking host: every pose of the local pose stream (and the bus status
+/// five times a second) out to `<prefix>/pose/<target>` (`<prefix>/status`).
+fn poses_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
+    let bus = trackbus_client::Bus::<ipc::Service>::open_as(
+        ctx.cfg.bus.as_str(),
+        &format!("bridge/{}/poses-out", ctx.cfg.host),
+    )
+    .map_err(|e| BridgeError::Worker(e.to_string()))?;
+    let mut out = Publishers {
+        session,
+        by_key: HashMap::new(),
+    };
+    let mut stream = None;
+    let mut status = None;
+    let mut said = false;
+    let mut buf = Vec::with_capacity(wire::HEADER_BYTES + wire::Kind::Pose.body_bytes());
+    let mut next_status = now_nanos();
+    while !ctx.shutdown.requested() {
+        let now = now_nanos();
+        if stream.is_none() {
+            match bus.pose_stream() {
+                Ok(s) => {
+                    tracing::info!("exporting the poses of bus {}", ctx.cfg.bus);
+                    stream = Some(s);
+                }
+                Err(e) => {
+                    if !said {
+                        tracing::info!("waiting for the fusion service: {e}");
+                        said = true;
+                    }
+                    ctx.shutdown.sleep(Duration::from_millis(100));
+                    continue;
+                }
+            }
+        }
+        if now >= next_status {
+            next_status = now + 200_000_000;
+            if status.is_none() {
+                status = bus.status().ok();
+            }
+            if let Some(s) = status.as_mut().and_then(|r| r.try_latest()) {
+                wire::encode_status(&mut buf, &ctx.header(Kind::Status), &s);
+                if out.put(ctx.key("status"), &buf) {
+                    ctx.state().sent += 1;
+                }
+            }
+        }
+        let Some(st) = stream.as_mut() else { continue };
+        let first = match st.next(Duration::from_millis(100)) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::debug!("pose stream: {e}");
+                None
+            }
+        };
+        let mut r = first;
+        while let Some(p) = r {
+            let t = p.pose.target;
+            if ctx.wants_target(&t) {
+                let mut h = p.header;
+                for s in [
+                    &mut h.t_sample_nanos,
+                    &mut h.t_read_nanos,
+                    &mut h.t_publish_nanos,
+                    &mut h.t_fusion_in_nanos,
+                    &mut h.t_fusion_out_nanos,
+                ] {
+                    *s = ctx.out_stamp(*s);
+                }
+                h.t_bridge_out_nanos = ctx.wire_now();
+                let wh = ctx.header(Kind::Pose);
+                // SAFETY: references to local copies are readable.
+                unsafe { wire::encode_pose(&mut buf, &wh, &h, &p.pose) };
+                let ok = out.put(ctx.key(&format!("pose/{t}")), &buf);
+                let mut s = ctx.state();
+                if ok {
+                    s.sent += 1;
+                } else {
+                    s.publish_errors += 1;
+                }
+                if let Some(e) = s.target(t) {
+                    e.state = BRIDGED_EXPORTING;
+                    e.poses += 1;
+                    e.t_last_nanos = now_nanos();
+                }
+            }
+            r = st.try_next();
+        }
+    }
+    Ok(())
+}
+
+/// Checks a pose that arrived from a peer (before its stamps are
+/// converted): `Err` with why it is refused.
+pub fn check_pose(key_target: &str, h: &PoseHeader, p: &Pose) -> Result<(), &'static str> {
+    if p.target.as_str().is_empty() || p.target.as_str() != key_target {
+        return Err("target name invalid or not the key's");
+    }
+    let finite = p
+        .pos_m
+        .iter()
+        .chain(&p.wxyz)
+        .chain(&p.lin_vel_m_s)
+        .chain(&p.ang_vel_rad_s)
+        .all(|v| v.is_finite())
+        && p.quality.is_finite()
+        && p.interocular_m.is_finite();
+    if !finite {
+        return Err("non-finite number");
+    }
+    let norm = p.wxyz.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if (norm - 1.0).abs() > UNIT_QUATERNION_TOLERANCE {
+        return Err("orientation is not a unit quaternion");
+    }
+    if p.pos_m.iter().map(|v| v * v).sum::<f64>().sqrt() > MAX_POSITION_M {
+        return Err("position absurdly far");
+    }
+    if !(0.0..=1.0).contains(&p.quality) || !(0.0..=1.0).contains(&p.interocular_m) {
+        return Err("quality or interocular distance out of range");
+    }
+    if p.state > PoseState::Lost as u32 || p.state == PoseState::None as u32 {
+        return Err("unknown or empty state");
+    }
+    if p.stale_after_nanos > MAX_STALE_AFTER_NANOS {
+        return Err("stale_after beyond 60 s");
+    }
+    if h.source_count as usize > trackbus_schema::MAX_POSE_SOURCES
+        || h.fusion_session == 0
+        || h.t_sample_nanos == 0
+    {
+        return Err("header not of a fusion service");
+    }
+    if h.used_sources()
+        .iter()
+        .any(|s| s.device.as_str().is_empty())
+    {
+        return Err("a source names no valid device");
+    }
+    Ok(())
+}
+
+/// Checks a pose's stamps against when it was sent (both in the sender's
+/// clock).
+fn check_pose_stamps(h: &PoseHeader, p: &Pose, t_send: u64) -> Result<(), &'static str> {
+    let newest = h
+        .t_sample_nanos
+        .max(h.t_fusion_out_nanos)
+        .max(h.t_bridge_out_nanos);
+    if newest > t_send.saturating_add(MAX_AHEAD_NANOS) {
+        return Err("stamps later than the message");
+    }
+    let fresh = matches!(p.state(), PoseState::Ok | PoseState::Predicted);
+    if fresh && t_send.saturating_sub(h.t_sample_nanos) > MAX_FRESH_AGE_NANOS {
+        return Err("a fresh pose with an old sample time");
+    }
+    Ok(())
+}
+
+/// One imported target's ports on the local bus.
+struct TargetOut {
+    name: Name,
+    slot: Publisher<ipc::Service, PoseSlot, ()>,
+    slot_at: *mut PoseSlot,
+    pose: Publisher<ipc::Service, Pose, PoseHeader>,
+    notifier: Notifier<ipc::Service>,
+    _owner: Notifier<ipc::Service>,
+    /// `(domain, t_last)` of the peer it is taken from.
+    origin: Option<(u32, u64)>,
+}
+
+impl Drop for TargetOut {
+    fn drop(&mut self) {
+        // Tell readers to look for the next writer's slot.
+        // SAFETY: `slot_at` points into `slot`'s data segment, alive until
+        // `slot` drops after this.
+        unsafe { slot::set_open(self.slot_at, false) };
+    }
+}
+
+/// Claims `target` on the local bus (one bridge per target) and makes its
+/// slot, pose and event services as the fusion service would.
+fn target_out(
+    node: &Node<ipc::Service>,
+    bus: &BusName,
+    target: Name,
+    readers: usize,
+) -> Result<Result<TargetOut, String>, BridgeError> {
+    let owner_name = bus.import_owner_service(&target)?;
+    let _ = node.try_cleanup_dead_nodes();
+    let owner_service = node
+        .service_builder(&owner_name)
+        .event()
+        .max_notifiers(1)
+        .max_listeners(4)
+        .max_nodes(16)
+        .open_or_create()
+        .map_err(|e| bus_err(&owner_name, e))?;
+    let owner = match owner_service.notifier_builder().create() {
+        Ok(n) => n,
+        Err(_) => {
+            return Ok(Err(format!(
+                "another bridge already imports target {target} on bus {bus}"
+            )));
+        }
+    };
+    // A local fusion service that publishes the target holds its slot's
+    // publishers: two writers would interleave.
+    let slot_name = bus.pose_slot_service(&target)?;
+    let slot_service = match node
+        .service_builder(&slot_name)
+        .publish_subscribe::<PoseSlot>()
+        .max_publishers(2)
+        .max_subscribers(readers)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .max_nodes(readers + 8)
+        .open_or_create()
+    {
+        Ok(s) => s,
+        Err(_) => node
+            .service_builder(&slot_name)
+            .publish_subscribe::<PoseSlot>()
+            .open()
+            .map_err(|e| bus_err(&slot_name, e))?,
+    };
+    if slot_service.dynamic_config().number_of_publishers() > 0 {
+        return Ok(Err(format!(
+            "target {target} is already published on bus {bus} (by its fusion service or a dead bridge not yet cleaned)"
+        )));
+    }
+    let slot = slot_service
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(|e| bus_err(&slot_name, e))?;
+    let sample = slot.loan_uninit().map_err(|e| bus_err(&slot_name, e))?;
+    let mut sample = sample.write_payload(PoseSlot::empty(target));
+    let slot_at: *mut PoseSlot = sample.payload_mut();
+    sample.send().map_err(|e| bus_err(&slot_name, e))?;
+
+    let pose_name = bus.pose_service(&target)?;
+    let pose_service = match node
+        .service_builder(&pose_name)
+        .publish_subscribe::<Pose>()
+        .user_header::<PoseHeader>()
+        .max_publishers(2)
+        .max_subscribers(readers)
+        .subscriber_max_buffer_size(1)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .max_nodes(readers + 8)
+        .open_or_create()
+    {
+        Ok(s) => s,
+        Err(_) => node
+            .service_builder(&pose_name)
+            .publish_subscribe::<Pose>()
+            .user_header::<PoseHeader>()
+            .open()
+            .map_err(|e| bus_err(&pose_name, e))?,
+    };
+    let pose = pose_service
+        .publisher_builder()
+        .create()
+        .map_err(|e| bus_err(&pose_name, e))?;
+    let event = match node
+        .service_builder(&pose_name)
+        .event()
+        .max_notifiers(2)
+        .max_listeners(readers)
+        .max_nodes(readers + 10)
+        .open_or_create()
+    {
+        Ok(e) => e,
+        Err(_) => node
+            .service_builder(&pose_name)
+            .event()
+            .open()
+            .map_err(|e| bus_err(&pose_name, e))?,
+    };
+    let notifier = event
+        .notifier_builder()
+        .create()
+        .map_err(|e| bus_err(&pose_name, e))?;
+    Ok(Ok(TargetOut {
+        name: target,
+        slot,
+        slot_at,
+        pose,
+        notifier,
+        _owner: owner,
+        origin: None,
+    }))
+}
+
+/// The local pose stream `<bus>/v1/poses`, if it can be had: a local fusion
+/// service may own it (then this is its second publisher), or the bridge
+/// creates it.
+struct StreamOut {
+    publisher: Publisher<ipc::Service, Pose, PoseHeader>,
+    notifier: Option<Notifier<ipc::Service>>,
+}
+
+fn stream_out(node: &Node<ipc::Service>, bus: &BusName) -> Option<StreamOut> {
+    let name = bus.pose_stream_service().ok()?;
+    let service = match node
+        .service_builder(&name)
+        .publish_subscribe::<Pose>()
+        .user_header::<PoseHeader>()
+        .max_publishers(2)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(65536)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .max_nodes(12)
+        .open_or_create()
+    {
+        Ok(s) => s,
+        Err(_) => node
+            .service_builder(&name)
+            .publish_subscribe::<Pose>()
+            .user_header::<PoseHeader>()
+            .open()
+            .ok()?,
+    };
+    let publisher = service.publisher_builder().create().ok()?;
+    let notifier = node
+        .service_builder(&name)
+        .event()
+        .open_or_create()
+        .ok()
+        .and_then(|e| e.notifier_builder().create().ok());
+    Some(StreamOut {
+        publisher,
+        notifier,
+    })
+}
+
+/// Render node: poses from `<prefix>/pose/*` into the local bus, every
+/// stamp converted to this host's clock.
+fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
+    let node = join::<ipc::Service>(&ctx.cfg.bus, &format!("bridge/{}/poses-in", ctx.cfg.host))?;
+    let sub = session
+        .declare_subscriber(ctx.key("pose/*"))
+        .with(zenoh::handlers::FifoChannel::new(65536))
+        .wait()
+        .map_err(zerr)?;
+    let status_sub = session
+        .declare_subscriber(ctx.key("status"))
+        .with(zenoh::handlers::RingChannel::new(1))
+        .wait()
+        .map_err(zerr)?;
+    let mut targets: Vec<TargetOut> = Vec::new();
+    let mut refused: Vec<Name> = Vec::new();
+    let mut stream: Option<StreamOut> = None;
+    let mut next_retry = 0u64;
+    let mut next_connect = 0u64;
+    let prefix = ctx.key("pose/");
+    // Targets named in the config are claimed at once, so renderers find
+    // them before the first pose.
+    if let Some(list) = ctx.cfg.targets.clone() {
+        for t in list {
+            claim(&ctx, &node, &mut targets, &mut refused, t)?;
+        }
+    }
+    while !ctx.shutdown.requested() {
+        let now = now_nanos();
+        if now >= next_retry {
+            next_retry = now + 1_000_000_000;
+            if stream.is_none() {
+                stream = stream_out(&node, &ctx.cfg.bus);
+            }
+            // A refused target is tried again: the other bridge may be gone.
+            for t in std::mem::take(&mut refused) {
+                claim(&ctx, &node, &mut targets, &mut refused, t)?;
+            }
+        }
+        if now >= next_connect {
+            next_connect = now + 100_000_000;
+            for t in &targets {
+                let _ = t.slot.update_connections();
+            }
+        }
+        while let Ok(Some(s)) = status_sub.try_recv() {
+            let bytes = s.payload().to_bytes();
+            match wire::decode(&bytes) {
+                Ok((h, _)) if h.kind == Kind::Status && h.domain != ctx.domain => {
+                    let mut st = ctx.state();
+                    st.seen(h.domain, h.session, now);
+                    st.received += 1;
+                }
+                Ok(_) => ctx.state().refused += 1,
+                Err(_) => ctx.state().malformed += 1,
+            }
+        }
+        let sample = match sub.recv_timeout(Duration::from_millis(100)) {
+            Ok(Some(s)) => s,
+            Ok(None) => continue,
+            Err(e) => return Err(zerr(e)),
+        };
+        let t_in = now_nanos();
+        let bytes = sample.payload().to_bytes();
+        let key = sample.key_expr().as_str();
+        let key_target = key.strip_prefix(prefix.as_str()).unwrap_or("");
+        let (h, body) = match wire::decode(&bytes) {
+            Ok((h, body)) if h.kind == Kind::Pose => (h, body),
+            Ok(_) | Err(_) => {
+                ctx.state().malformed += 1;
+                tracing::debug!(key, "malformed message dropped");
+                continue;
+            }
+        };
+        if h.domain == ctx.domain {
+            ctx.state().refused += 1;
+            continue;
+        }
+        let (mut ph, pose) = wire::pose_body(body);
+        if let Err(why) =
+            check_pose(key_target, &ph, &pose).and_then(|()| check_pose_stamps(&ph, &pose, h.t_send_nanos))
+        {
+            ctx.state().refused += 1;
+            tracing::debug!(key, why, "pose refused");
+            continue;
+        }
+        let target = pose.target;
+        if !ctx.wants_target(&target) || refused.contains(&target) {
+            continue;
+        }
+        let offset = {
+            let mut st = ctx.state();
+            st.seen(h.domain, h.session, t_in);
+            st.offset_of(h.domain)
+        };
+        let Some(offset) = offset else {
+            ctx.state().unsynced += 1;
+            continue;
+        };
+        let t_send_local = ctx.in_stamp(h.t_send_nanos, offset);
+        if t_send_local > t_in.saturating_add(MAX_AHEAD_NANOS)
+            || t_in.saturating_sub(t_send_local) > MAX_DELIVERY_NANOS
+        {
+            ctx.state().refused += 1;
+            continue;
+        }
+        if !targets.iter().any(|t| t.name == target) {
+            claim(&ctx, &node, &mut targets, &mut refused, target)?;
+        }
+        let Some(out) = targets.iter_mut().find(|t| t.name == target) else {
+            continue;
+        };
+        // One origin per target: a second host exporting the same target
+        // is dropped while the first is live, never interleaved.
+        match out.origin {
+            Some((d, t_last))
+                if d != h.domain && t_in.saturating_sub(t_last) <= ORIGIN_TIMEOUT_NANOS =>
+            {
+                let mut st = ctx.state();
+                st.refused += 1;
+                if let Some(e) = st.target(target) {
+                    e.other_origin += 1;
+                }
+                continue;
+            }
+            _ => out.origin = Some((h.domain, t_in)),
+        }
+        for s in [
+            &mut ph.t_sample_nanos,
+            &mut ph.t_read_nanos,
+            &mut ph.t_publish_nanos,
+            &mut ph.t_fusion_in_nanos,
+            &mut ph.t_fusion_out_nanos,
+            &mut ph.t_bridge_out_nanos,
+        ] {
+            *s = ctx.in_stamp(*s, offset);
+        }
+        ph.clock = h.domain;
+        let t_pub = now_nanos();
+        ph.t_bridge_in_nanos = t_pub;
+        let mut pose = pose;
+        // The hop delays every pose: a pose is stale two periods after it
+        // would have arrived, not two periods after its sample.
+        let hop = t_pub.saturating_sub(ph.t_fusion_out_nanos);
+        if pose.stale_after_nanos > 0 {
+            pose.stale_after_nanos = pose.stale_after_nanos.saturating_add(hop);
+        }
+        // SAFETY: `slot_at` is this bridge's own slot, written only here.
+        unsafe { slot::write(out.slot_at, &ph, &pose) };
+        let mut ok = match out.pose.loan_uninit() {
+            Ok(mut s) => {
+                *s.user_header_mut() = ph;
+                s.write_payload(pose).send().is_ok()
+            }
+            Err(_) => false,
+        };
+        ok &= out.notifier.notify().is_ok();
+        if let Some(so) = stream.as_mut() {
+            if let Ok(mut s) = so.publisher.loan_uninit() {
+                *s.user_header_mut() = ph;
+                let _ = s.write_payload(pose).send();
+            }
+            if let Some(n) = &so.notifier {
+                let _ = n.notify();
+            }
+        }
+        let mut st = ctx.state();
+        st.received += 1;
+        if !ok {
+            st.publish_errors += 1;
+        }
+        if let Some(e) = st.target(target) {
+            e.state = BRIDGED_IMPORTING;
+            e.domain = h.domain;
+            e.poses += 1;
+            e.t_last_nanos = t_pub;
+            e.hop_nanos = t_pub.saturating_sub(ph.t_bridge_out_nanos);
+        }
+    }
+    Ok(())
+}
+
+fn claim(
+    ctx: &Ctx,
+    node: &Node<ipc::Service>,
+    targets: &mut Vec<TargetOut>,
+    refused: &mut Vec<Name>,
+    t: Name,
+) -> Result<(), BridgeError> {
+    match target_out(node, &ctx.cfg.bus, t, ctx.cfg.max_readers)? {
+        Ok(out) => {
+            tracing::info!(target = %t, "importing");
+            targets.push(out);
+            if let Some(e) = ctx.state().target(t) {
+                e.state = BRIDGED_WAITING;
+            }
+        }
+        Err(why) => {
+            if !refused.contains(&t) {
+                refused.push(t);
+            }
+            let mut st = ctx.state();
+            if let Some(e) = st.target(t) {
+                if e.state != BRIDGED_REFUSED {
+                    tracing::warn!(target = %t, "refused: {why}");
+                }
+                e.state = BRIDGED_REFUSED;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The local raw queue's service, opened as a driver opens it.
+fn open_raw(
+    node: &Node<ipc::Service>,
+    bus: &BusName,
+) -> Option<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        ipc::Service,
+        RawSample,
+        RawHeader,
+    >,
+> {
+    let name = bus.raw_service().ok()?;
+    node.service_builder(&name)
+        .publish_subscribe::<RawSample>()
+        .user_header::<RawHeader>()
+        .open()
+        .ok()
+}
+
+/// Tracking host: remote drivers' samples from `<prefix>/raw/*` into the
+/// local raw queue, checked as the fusion service checks them, device and
+/// session kept, stamps converted.
+fn raw_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
+    let node = join::<ipc::Service>(&ctx.cfg.bus, &format!("bridge/{}/raw-in", ctx.cfg.host))?;
+    let sub = session
+        .declare_subscriber(ctx.key("raw/*"))
+        .with(zenoh::handlers::FifoChannel::new(65536))
+        .wait()
+        .map_err(zerr)?;
+    let prefix = ctx.key("raw/");
+    let mut port: Option<(
+        Publisher<ipc::Service, RawSample, RawHeader>,
+        Option<Notifier<ipc::Service>>,
+    )> = None;
+    let mut said = false;
+    while !ctx.shutdown.requested() {
+        if port.is_none() {
+            port = open_raw(&node, &ctx.cfg.bus).and_then(|s| {
+                let p = s.publisher_builder().create().ok()?;
+                let n = ctx
+                    .cfg
+                    .bus
+                    .raw_service()
+                    .ok()
+                    .and_then(|name| node.service_builder(&name).event().open().ok())
+                    .and_then(|e| e.notifier_builder().create().ok());
+                Some((p, n))
+            });
+            if port.is_none() {
+                if !said {
+                    tracing::info!("waiting for the fusion service's raw queue");
+                    said = true;
+                }
+                ctx.shutdown.sleep(Duration::from_millis(100));
+                continue;
+            }
+        }
+        let sample = match sub.recv_timeout(Duration::from_millis(100)) {
+            Ok(Some(s)) => s,
+            Ok(None) => continue,
+            Err(e) => return Err(zerr(e)),
+        };
+        let t_in = now_nanos();
+        let bytes = sample.payload().to_bytes();
+        let key_device = sample
+            .key_expr()
+            .as_str()
+            .strip_prefix(prefix.as_str())
+            .unwrap_or("");
+        let (h, body) = match wire::decode(&bytes) {
+            Ok((h, body)) if h.kind == Kind::Raw => (h, body),
+            _ => {
+                ctx.state().malformed += 1;
+                continue;
+            }
+        };
+        let (mut rh, rs) = wire::raw_body(body);
+        if h.domain == ctx.domain
+            || rh.device.as_str().is_empty()
+            || rh.device.as_str() != key_device
+            || !ctx.cfg.devices.contains(&rh.device)
+        {
+            ctx.state().refused += 1;
+            continue;
+        }
+        let offset = {
+            let mut st = ctx.state();
+            st.seen(h.domain, h.session, t_in);
+            st.offset_of(h.domain)
+        };
+        let Some(offset) = offset else {
+            ctx.state().unsynced += 1;
+            continue;
+        };
+        for s in [
+            &mut rh.t_sample_nanos,
+            &mut rh.t_read_nanos,
+            &mut rh.t_publish_nanos,
+        ] {
+            *s = ctx.in_stamp(*s, offset);
+        }
+        rh.clock = ClockDomain::LOCAL.0;
+        rh.driver_pid = std::process::id();
+        if let Err((why, text)) =
+            trackbus_fusion::service::validate(&rh, &rs, t_in, &ctx.cfg.limits)
+        {
+            ctx.state().refused += 1;
+            tracing::debug!(device = %rh.device, why = why.as_str(), "{text}");
+            continue;
+        }
+        let Some((p, n)) = port.as_ref() else { continue };
+        let ok = match p.loan_uninit() {
+            Ok(mut s) => {
+                *s.user_header_mut() = rh;
+                s.write_payload(rs).send().is_ok()
+            }
+            Err(_) => false,
+        };
+        if let Some(n) = n {
+            let _ = n.notify();
+        }
+        let mut st = ctx.state();
+        if ok {
+            st.raw_in += 1;
+            st.received += 1;
+        } else {
+            st.publish_errors += 1;
+        }
+    }
+    Ok(())
+}
+
+/// Render node: the local drivers' samples of the configured devices out to
+/// `<prefix>/raw/<device>`.
+fn raw_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
+    let node = join::<ipc::Service>(&ctx.cfg.bus, &format!("bridge/{}/raw-out", ctx.cfg.host))?;
+    let mut out = Publishers {
+        session,
+        by_key: HashMap::new(),
+    };
+    let mut said = false;
+    let mut buf = Vec::with_capacity(wire::HEADER_BYTES + Kind::Raw.body_bytes());
+    let (service, listener) = loop {
+        if ctx.shutdown.requested() {
+            return Ok(());
+        }
+        if let Some(s) = open_raw(&node, &ctx.cfg.bus) {
+            let l = ctx
+                .cfg
+                .bus
+                .raw_service()
+                .ok()
+                .and_then(|name| node.service_builder(&name).event().open().ok())
+                .and_then(|e| e.listener_builder().create().ok());
+            break (s, l);
+        }
+        if !said {
+            tracing::info!("waiting for the local raw queue (a fusion service on this bus)");
+            said = true;
+        }
+        ctx.shutdown.sleep(Duration::from_millis(100));
+    };
+    let name = ctx.cfg.bus.raw_service()?;
+    let buffer = service.static_config().subscriber_max_buffer_size();
+    let sub = service
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| bus_err(&name, e))?;
+    while !ctx.shutdown.requested() {
+        match &listener {
+            Some(l) => {
+                let _ = l.timed_wait(|_| {}, Duration::from_millis(100));
+            }
+            None => std::thread::sleep(Duration::from_millis(1)),
+        }
+        while let Ok(Some(s)) = sub.receive() {
+            let rh = s.user_header();
+            if !ctx.cfg.devices.contains(&rh.device) {
+                continue;
+            }
+            let mut h = *rh;
+            for t in [
+                &mut h.t_sample_nanos,
+                &mut h.t_read_nanos,
+                &mut h.t_publish_nanos,
+            ] {
+                *t = ctx.out_stamp(*t);
+            }
+            let payload: *const RawSample = s.payload();
+            // SAFETY: `h` is a local copy; `payload` points into the
+            // received sample, readable while `s` lives.
+            unsafe { wire::encode_raw(&mut buf, &ctx.header(Kind::Raw), &h, payload) };
+            let ok = out.put(ctx.key(&format!("raw/{}", h.device)), &buf);
+            let mut st = ctx.state();
+            if ok {
+                st.raw_out += 1;
+                st.sent += 1;
+            } else {
+                st.publish_errors += 1;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The offsets and counters a bridge status holds, for tools.
+pub fn describe_peer(p: &PeerClock) -> String {
+    if p.synced == 0 {
+        return format!("{} (not synced yet)", p.host);
+    }
+    format!(
+        "{}: offset {:+.3} ms ± {:.3} ms (rtt {:.3} ms, {} exchanges)",
+        p.host,
+        p.offset_nanos as f64 / 1e6,
+        p.uncertainty_nanos as f64 / 1e6,
+        p.rtt_nanos as f64 / 1e6,
+        p.exchanges
+    )
+}
+
+/// The bus status a tracking host sent, for tests and tools.
+pub fn status_body(body: &[u8]) -> BusStatus {
+    wire::get_pod(body)
+}
