@@ -83,6 +83,7 @@ pub fn run(data: &[u8]) {
                     .expect("a validated lighthouse device has options");
                 assert_eq!(o.get_ref().problems(), Vec::<String>::new());
             }
+            DriverKind::Blob => assert_eq!(c.blob_options().problems(), Vec::<String>::new()),
             DriverKind::Exec => assert!(c.command.is_some()),
         }
     }
