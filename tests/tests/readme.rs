@@ -13,7 +13,7 @@ fn readme_example_is_the_compiled_example() {
         readme.contains(&format!("```rust\n{example}```")),
         "README.md's renderer example differs from clients/renderer/examples/head.rs"
     );
-    assert!(example.lines().count() <= 20);
+    assert!(example.lines().count() <= 30);
 }
 
 #[test]
@@ -85,4 +85,46 @@ fn the_demo_registration_undoes_the_demo_tracker_frames() {
     let o = reg.targets["head"].sensor_from_target;
     let mount = head.sensors[0].mount.isometry();
     assert!((o.to_homogeneous() - mount.to_homogeneous()).abs().max() < 1e-12);
+}
+
+/// Issue 12: the README's example, run with no lab on its bus, waits its
+/// 10 s and then prints the client's message — what is wrong and what to do
+/// — not a `Debug` dump of the error (`main` returning the error printed
+/// `Error: TargetNotFound { target: "head", .. }`).
+#[test]
+fn the_readme_example_prints_a_missing_target_as_a_message() {
+    use std::time::Duration;
+    let example = trackbus_tests::bin("trackbus")
+        .parent()
+        .unwrap()
+        .join("examples/head");
+    assert!(
+        example.is_file(),
+        "{} is not built: `cargo test --workspace` builds it (or `cargo build -p trackbus_client --examples`)",
+        example.display()
+    );
+    let bus = trackbus_tests::TestBus::new("readme-err");
+    let mut child = std::process::Command::new(&example)
+        .env("TRACKBUS_BUS", &bus.name)
+        .current_dir(&bus.dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // It gives up after its own 10 s; a deadline against a hang, not a timing.
+    trackbus_tests::wait_for(Duration::from_secs(120), "the example to give up", || {
+        child.try_wait().unwrap()
+    });
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.starts_with(&format!(
+            "error: target \"head\" is not published on bus {} (targets there now: none); is the fusion service running, and is the target in lab.toml?",
+            bus.name
+        )),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("TargetNotFound"), "{stderr}");
+    bus.assert_clean();
 }

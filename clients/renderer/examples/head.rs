@@ -1,7 +1,17 @@
 //! Read the head pose and the eyes once per frame, as a renderer would.
-use std::time::Duration;
+use std::{process::ExitCode, time::Duration};
 
-fn main() -> Result<(), trackbus_client::ClientError> {
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}"); // the message, then its causes
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> Result<(), trackbus_client::ClientError> {
     let bus = trackbus_client::Bus::from_env()?; // TRACKBUS_BUS, default "trackbus"
     let mut head = bus.wait_for_target("head", Duration::from_secs(10))?;
     for _frame in 0..900 {

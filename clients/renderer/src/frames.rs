@@ -62,6 +62,7 @@ impl<S: Service> Bus<S> {
             .map_err(|e| ClientError::Open {
                 service: name.to_string(),
                 hint: explain::pubsub_open_or_create(e),
+                source: e.into(),
             })?;
         let publisher = service
             .publisher_builder()
@@ -69,7 +70,7 @@ impl<S: Service> Bus<S> {
             .create()
             .map_err(|e| ClientError::Port {
                 service: name.to_string(),
-                detail: format!("{e:?}"),
+                source: e.into(),
             })?;
         Ok(FrameReporter {
             publisher,
@@ -132,6 +133,7 @@ impl<S: Service> Bus<S> {
             .map_err(|e| ClientError::Open {
                 service: name.to_string(),
                 hint: explain::pubsub_open(e),
+                source: e.into(),
             })?;
         let subscriber = service
             .subscriber_builder()
@@ -139,7 +141,7 @@ impl<S: Service> Bus<S> {
             .create()
             .map_err(|e| ClientError::Port {
                 service: name.to_string(),
-                detail: format!("{e:?}"),
+                source: e.into(),
             })?;
         Ok(FrameReader { subscriber })
     }
@@ -217,18 +219,15 @@ impl<S: Service> FrameReporter<S> {
             flags,
             reserved: 0,
         };
-        let port = |e: String| ClientError::Port {
+        let port = |e: crate::Cause| ClientError::Port {
             service: format!("frames/{}", self.renderer),
-            detail: e,
+            source: e,
         };
-        let chunk = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| port(format!("{e:?}")))?;
+        let chunk = self.publisher.loan_uninit().map_err(|e| port(e.into()))?;
         chunk
             .write_payload(report)
             .send()
-            .map_err(|e| port(format!("{e:?}")))?;
+            .map_err(|e| port(e.into()))?;
         self.frame += 1;
         Ok(())
     }

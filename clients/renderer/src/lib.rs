@@ -19,6 +19,9 @@
 //! # Ok::<(), trackbus_client::ClientError>(())
 //! ```
 //!
+//! Print a [`ClientError`] with `{e:#}`: the message says what to do, the
+//! causes after it what iceoryx2 reported.
+//!
 //! A reader keeps working when drivers restart or are swapped and when the
 //! fusion service restarts: it sees the pose go stale (its age grows past
 //! [`Pose::stale_after_nanos`]) and then fresh again, without reopening.
@@ -36,13 +39,19 @@ use iceoryx2::sample::Sample;
 use iceoryx2::service::Service;
 use iceoryx2::service::builder::event::EventOpenError;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
-use nalgebra::{Isometry3, Point3};
 use trackbus_schema::{
-    BUS_ENV, BusName, BusStatus, DEFAULT_BUS, Name, NameError, Pose, PoseHeader, PoseSlot,
-    PoseState, SlotRead, explain, now_nanos, slot,
+    BUS_ENV, BusName, BusStatus, DEFAULT_BUS, Name, NameError, PoseSlot, SlotRead, explain,
+    now_nanos, slot,
 };
 
+/// nalgebra, whose types this crate's API returns ([`PoseReading::isometry`],
+/// [`Eyes`]); use these and a renderer needs no nalgebra dependency of its
+/// own, nor can it end up with a second, mismatched version.
+pub use nalgebra;
+pub use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 pub use trackbus_schema;
+/// The pose and its state, as read from the bus.
+pub use trackbus_schema::{Pose, PoseHeader, PoseState};
 
 mod frames;
 mod predict;
@@ -50,27 +59,30 @@ mod predict;
 pub use frames::{FRAME_QUEUE, FrameReader, FrameReporter};
 pub use predict::{DEFAULT_MAX_HORIZON, PredictError, Predicted, extrapolate};
 
+/// The underlying error of a [`ClientError`]: an iceoryx2 error, kept as
+/// the error's [`source`](std::error::Error::source).
+pub type Cause = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 /// Why a reader cannot do what was asked.
+///
+/// `{e}` prints what went wrong and what to do; `{e:#}` adds the underlying
+/// errors (`: `-separated, as `anyhow` prints with `{:#}`), and
+/// [`std::error::Error::source`] gives them one by one.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
     /// The bus name is not valid.
-    #[error("invalid bus name")]
     Bus(#[source] NameError),
     /// The target name is not valid.
-    #[error("invalid target name")]
     TargetName(#[source] NameError),
     /// The process could not join the bus.
-    #[error("cannot join bus {bus}: {detail}; all processes of a bus must run as the same user")]
     Join {
         /// The bus.
         bus: String,
         /// iceoryx2's error.
-        detail: String,
+        #[source]
+        source: Cause,
     },
     /// Nothing publishes this target.
-    #[error(
-        "target {target:?} is not published on bus {bus} (targets there now: {known}); is the fusion service running, and is the target in lab.toml?"
-    )]
     TargetNotFound {
         /// The target asked for.
         target: String,
@@ -80,24 +92,76 @@ pub enum ClientError {
         known: String,
     },
     /// A service exists but cannot be opened.
-    #[error("cannot open {service}: {hint}")]
     Open {
         /// The service.
         service: String,
         /// What it means and what to do.
         hint: &'static str,
+        /// iceoryx2's error.
+        #[source]
+        source: Cause,
     },
-    /// A port cannot be created (the service is full).
-    #[error("cannot read {service}: {detail}; raise [fusion] max_readers in lab.toml")]
+    /// A port cannot be created (the service is full), or a sample cannot
+    /// be sent on it.
     Port {
         /// The service.
         service: String,
         /// iceoryx2's error.
-        detail: String,
+        #[source]
+        source: Cause,
     },
     /// Waiting for an update failed.
-    #[error("waiting for an update failed: {0}")]
-    Wait(String),
+    Wait(#[source] ListenerWaitError),
+}
+
+impl std::fmt::Display for ClientError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Bus(_) => write!(f, "invalid bus name"),
+            Self::TargetName(_) => write!(f, "invalid target name"),
+            Self::Join { bus, .. } => write!(
+                f,
+                "cannot join bus {bus} (all processes of a bus must run as the same user)"
+            ),
+            Self::TargetNotFound { target, bus, known } => write!(
+                f,
+                "target {target:?} is not published on bus {bus} (targets there now: {known}); is the fusion service running, and is the target in lab.toml?"
+            ),
+            Self::Open { service, hint, .. } => write!(f, "cannot open {service}: {hint}"),
+            Self::Port { service, source } => {
+                write!(f, "cannot use a port of {service}")?;
+                if is_full(source.as_ref()) {
+                    write!(
+                        f,
+                        " (every reader slot is taken: raise [fusion] max_readers in lab.toml)"
+                    )?;
+                }
+                Ok(())
+            }
+            Self::Wait(_) => write!(f, "waiting for an update failed"),
+        }?;
+        if f.alternate() {
+            let mut cause = std::error::Error::source(self);
+            while let Some(c) = cause {
+                write!(f, ": {c}")?;
+                cause = c.source();
+            }
+        }
+        Ok(())
+    }
+}
+
+/// True when `e` says a service has no room for another port.
+fn is_full(e: &(dyn std::error::Error + 'static)) -> bool {
+    use iceoryx2::port::listener::ListenerCreateError;
+    use iceoryx2::port::subscriber::SubscriberCreateError;
+    matches!(
+        e.downcast_ref::<SubscriberCreateError>(),
+        Some(SubscriberCreateError::ExceedsMaxSupportedSubscribers)
+    ) || matches!(
+        e.downcast_ref::<ListenerCreateError>(),
+        Some(ListenerCreateError::ExceedsMaxSupportedListeners)
+    )
 }
 
 /// A connection to one bus. Open targets from it; it can be dropped only
@@ -136,17 +200,17 @@ impl<S: Service> Bus<S> {
     /// between processes, `local::Service` inside one process for tests).
     pub fn join(name: &str, node_name: &str) -> Result<Self, ClientError> {
         let name = BusName::new(name).map_err(ClientError::Bus)?;
-        let fail = |detail: String| ClientError::Join {
+        let fail = |source: Cause| ClientError::Join {
             bus: name.to_string(),
-            detail,
+            source,
         };
-        let node_name = NodeName::new(node_name).map_err(|e| fail(format!("{e:?}")))?;
+        let node_name = NodeName::new(node_name).map_err(|e| fail(e.into()))?;
         let node = NodeBuilder::new()
             .name(&node_name)
             .config(&name.iceoryx_config())
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<S>()
-            .map_err(|e| fail(format!("{e:?}")))?;
+            .map_err(|e| fail(e.into()))?;
         Ok(Self { name, node })
     }
 
@@ -165,7 +229,10 @@ impl<S: Service> Bus<S> {
         let prefix = format!("{}/{}/pose/", self.name, trackbus_schema::LAYOUT_VERSION);
         let mut out = Vec::new();
         let _ = S::list(self.node.config(), |details| {
+            // `pose/<target>/unfiltered` is a target's pose before its
+            // filter, not a target of its own.
             if let Some(t) = details.static_details.name().as_str().strip_prefix(&prefix)
+                && !t.contains('/')
                 && !out.iter().any(|o| o == t)
             {
                 out.push(t.to_owned());
@@ -208,6 +275,7 @@ impl<S: Service> Bus<S> {
                 return Err(ClientError::Open {
                     service: name.to_string(),
                     hint: explain::pubsub_open(e),
+                    source: e.into(),
                 });
             }
         };
@@ -217,7 +285,7 @@ impl<S: Service> Bus<S> {
             .create()
             .map_err(|e| ClientError::Port {
                 service: name.to_string(),
-                detail: format!("{e:?}"),
+                source: e.into(),
             })?;
         let slot_subscriber = self.slot_subscriber(&t)?;
         let event = self.node.service_builder(&name).event().open().map_err(
@@ -233,6 +301,7 @@ impl<S: Service> Bus<S> {
                 e => ClientError::Open {
                     service: format!("{name} (event)"),
                     hint: explain::event_open(e),
+                    source: e.into(),
                 },
             },
         )?;
@@ -272,6 +341,7 @@ impl<S: Service> Bus<S> {
                 return Err(ClientError::Open {
                     service: name.to_string(),
                     hint: explain::pubsub_open(e),
+                    source: e.into(),
                 });
             }
         };
@@ -282,7 +352,7 @@ impl<S: Service> Bus<S> {
             .map(Some)
             .map_err(|e| ClientError::Port {
                 service: name.to_string(),
-                detail: format!("{e:?}"),
+                source: e.into(),
             })
     }
 
@@ -323,6 +393,7 @@ impl<S: Service> Bus<S> {
         let open_err = |e: PublishSubscribeOpenError| ClientError::Open {
             service: name.to_string(),
             hint: explain::pubsub_open(e),
+            source: e.into(),
         };
         let service = self
             .node
@@ -339,7 +410,7 @@ impl<S: Service> Bus<S> {
             .create()
             .map_err(|e| ClientError::Port {
                 service: name.to_string(),
-                detail: format!("{e:?}"),
+                source: e.into(),
             })?;
         let event = open_event(&self.node, &name)?;
         Ok(PoseStream {
@@ -364,6 +435,7 @@ impl<S: Service> Bus<S> {
             .map_err(|e| ClientError::Open {
                 service: name.to_string(),
                 hint: explain::pubsub_open(e),
+                source: e.into(),
             })?;
         let subscriber = service
             .subscriber_builder()
@@ -371,7 +443,7 @@ impl<S: Service> Bus<S> {
             .create()
             .map_err(|e| ClientError::Port {
                 service: name.to_string(),
-                detail: format!("{e:?}"),
+                source: e.into(),
             })?;
         Ok(StatusReader { subscriber })
     }
@@ -394,6 +466,7 @@ fn open_event<S: Service>(
                 return Err(ClientError::Open {
                     service: format!("{name} (event)"),
                     hint: explain::event_open(e),
+                    source: e.into(),
                 });
             }
         }
@@ -409,7 +482,7 @@ fn create_listener<S: Service>(
         .create()
         .map_err(|e| ClientError::Port {
             service: format!("{name} (event)"),
-            detail: format!("{e:?}"),
+            source: e.into(),
         })
 }
 
@@ -619,7 +692,7 @@ impl<S: Service> LatestPose<S> {
                     .create()
                     .map_err(|e| ClientError::Port {
                         service: format!("{} (event)", self.service_name),
-                        detail: format!("{e:?}"),
+                        source: e.into(),
                     })?;
             self.listener = Some(listener);
         }
@@ -659,7 +732,7 @@ impl<S: Service> LatestPose<S> {
 fn timed_wait<S: Service>(listener: &Listener<S>, timeout: Duration) -> Result<(), ClientError> {
     match listener.timed_wait(|_| {}, timeout) {
         Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-        Err(e) => Err(ClientError::Wait(format!("{e:?}"))),
+        Err(e) => Err(ClientError::Wait(e)),
     }
 }
 
@@ -698,12 +771,9 @@ impl<S: Service> PoseStream<S> {
     }
 
     fn listen(&mut self) -> Result<&Listener<S>, ClientError> {
-        if self.listener.is_none() {
-            self.listener = Some(create_listener(&self.event, &self.name)?);
-        }
-        match &self.listener {
+        match &mut self.listener {
             Some(l) => Ok(l),
-            None => Err(ClientError::Wait("no listener".into())),
+            empty => Ok(empty.insert(create_listener(&self.event, &self.name)?)),
         }
     }
 
@@ -806,6 +876,38 @@ mod tests {
             reading(PoseState::Ok, 10_000, 5_000).age(),
             Duration::from_nanos(5_000)
         );
+    }
+
+    /// Issue 12: a missing target printed `TargetNotFound { target: .. }`
+    /// (the example's `main` returned the error, which prints its Debug);
+    /// `{e}` and `{e:#}` say what is wrong and what to do.
+    #[test]
+    fn a_missing_target_prints_its_message_and_an_invalid_bus_its_cause() {
+        let bus_name = format!("t-clerr-{}", std::process::id());
+        let bus = Bus::<iceoryx2::prelude::local::Service>::join(&bus_name, "client").unwrap();
+        let e = bus.target("head").unwrap_err();
+        let (plain, alt) = (format!("{e}"), format!("{e:#}"));
+        assert!(matches!(e, ClientError::TargetNotFound { .. }), "{e:?}");
+        assert!(
+            plain.starts_with(&format!(
+                "target \"head\" is not published on bus {bus_name} (targets there now: none)"
+            )),
+            "{plain}"
+        );
+        assert!(plain.contains("is the fusion service running"), "{plain}");
+        assert!(
+            !alt.contains("TargetNotFound") && !alt.contains('{'),
+            "{alt}"
+        );
+        assert_eq!(plain, alt, "no cause to add");
+
+        // The cause is kept as the error's source, not flattened into a string.
+        let e = Bus::<iceoryx2::prelude::local::Service>::join("no spaces", "client").unwrap_err();
+        assert!(matches!(e, ClientError::Bus(_)), "{e:?}");
+        let source = std::error::Error::source(&e).expect("a source").to_string();
+        assert!(source.contains("' '"), "{source}");
+        assert_eq!(e.to_string(), "invalid bus name");
+        assert_eq!(format!("{e:#}"), format!("invalid bus name: {source}"));
     }
 
     #[test]

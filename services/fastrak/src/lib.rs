@@ -8,7 +8,7 @@
 //!   reconnects with backoff.
 //!
 //! The binary `trackbus-fastrak` wires these to the command line and the
-//! bus; see the crate's README for the lab.toml section.
+//! bus; see docs/fastrak.md for the lab.toml section.
 
 pub mod device;
 pub mod driver;

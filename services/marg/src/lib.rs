@@ -16,7 +16,7 @@
 //! - [`ellipsoid`]: the hard/soft-iron fit; [`calibrate`]: the command.
 //!
 //! The binary `trackbus-marg` wires these to the command line and the bus;
-//! see the crate's README for the lab.toml section and the protocols.
+//! see docs/marg.md for the lab.toml section and the protocols.
 
 pub mod binary;
 pub mod calibrate;

@@ -551,7 +551,7 @@ fn default_clock_window_s() -> u32 {
 /// `[devices.<id>.marg.limits]`: what the driver believes a sample can
 /// be. Values beyond a sensor's range mark that sensor's part of the
 /// sample invalid; a median norm outside its band (unit mix-up: g for m/s²,
-/// mG for µT) does the same until it is back inside. See the README.
+/// mG for µT) does the same until it is back inside. See docs/marg.md.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Limits {

@@ -1166,7 +1166,7 @@ impl Wizard {
                 l.push(String::new());
             }
             l.push("Holding the sensor at several known points and fitting them by least squares is about".into());
-            l.push("three times more accurate than one point held by hand (see the README's accuracy tables).".into());
+            l.push("three times more accurate than one point held by hand (see the accuracy tables in docs/registration.md).".into());
             l.push(format!(
                 "The {} points, each held like in step 1 (axes along the screen's):",
                 self.setup.points.len()
