@@ -38,6 +38,8 @@ enum Command {
     Eval(command::eval::EvalArgs),
     Record(command::record::RecordArgs),
     Replay(command::replay::ReplayArgs),
+    Bridge(command::bridge::Args),
+    Filter(command::filter::FilterArgs),
 }
 
 fn main() -> ExitCode {
@@ -55,6 +57,8 @@ fn main() -> ExitCode {
         Command::Eval(a) => command::eval::run(a),
         Command::Record(a) => command::record::run(a).map(|()| ExitCode::SUCCESS),
         Command::Replay(a) => command::replay::run(a).map(|()| ExitCode::SUCCESS),
+        Command::Bridge(a) => command::bridge::run(a),
+        Command::Filter(a) => command::filter::run_command(a).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

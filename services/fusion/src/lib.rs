@@ -11,6 +11,7 @@
 //! `registration.toml` when it changes, and sweeps dead processes' resources.
 
 pub mod devices;
+pub mod inertial;
 pub mod reload;
 pub mod service;
 pub mod slot;

@@ -5,6 +5,7 @@
 //! of every tracked body on `<bus>/v1/truth/<device-id>`, so accuracy can be
 //! measured end to end.
 
+mod imu;
 mod model;
 
 use std::process::ExitCode;
@@ -27,6 +28,11 @@ use crate::model::TrackerModel;
 /// A simulated 6-DOF tracker: a real model of a tracking device (several
 /// sensors on trajectories, Gaussian noise, quantisation, dropouts, latency,
 /// its own frame offset from the display), publishing on a trackbus.
+///
+/// With an `[devices.<id>.sim.imu]` table its sensors are simulated MARG
+/// IMUs instead: raw gyroscope, accelerometer and magnetometer samples of
+/// the same motion (bias, noise, a dipped magnetic field, dropouts), for the
+/// fusion service's Madgwick filter.
 ///
 /// Its options come from `[devices.<id>.sim]` in the lab file given with
 /// --config; without one it runs one sensor on a figure-eight. Ground truth
@@ -82,6 +88,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut model =
         TrackerModel::new(&options, &base_dir, seed).context("cannot build the tracker model")?;
     let mut faults = StdRng::seed_from_u64(seed ^ 0x5eed);
+    // With an [imu] table the sensors are simulated MARG IMUs.
+    let mut imus = options
+        .imu
+        .as_ref()
+        .map(|i| imu::SimulatedImus::new(i, seed, model.sensor_count()));
 
     let shutdown = Shutdown::install().context("cannot install the signal handler")?;
     let node = join::<ipc::Service>(&setup.bus, &driver_node_name(&setup.device_id))?;
@@ -109,7 +120,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
     while pacer.wait(&shutdown) {
         let t_read = now_nanos();
         let t_sample = t_read.saturating_sub(latency_nanos).max(start);
-        let t_s = (t_sample - start) as f64 * 1e-9;
+        // Motion time: from this process's start, or from CLOCK_MONOTONIC
+        // (time_base = "monotonic") so other simulated devices agree.
+        let t_s = options
+            .time_base
+            .motion_time_s(t_sample, start, options.epoch_s);
         for sensor in 0..model.sensor_count() {
             let m = model.measure(sensor, t_s);
             sample_index += 1;
@@ -133,7 +148,18 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 transit_nanos: 0,
                 t_device_nanos: t_sample - start,
             };
-            let sample = RawSample::new(sensor as u16, Measurement::Pose(pose));
+            let measurement = match &mut imus {
+                Some(imus) => {
+                    let mut marg = imus.sample(sensor, t_s, &m.exact.rotation);
+                    // The NaN fault of a tracker lands in the gyro of an IMU.
+                    if pose.pos_m[0].is_nan() {
+                        marg.gyro_rad_s[0] = f64::NAN;
+                    }
+                    Measurement::Marg(marg)
+                }
+                None => Measurement::Pose(pose),
+            };
+            let sample = RawSample::new(sensor as u16, measurement);
             match publisher.publish_deferred(stamps, &sample) {
                 Ok(seq) => {
                     summary.count();

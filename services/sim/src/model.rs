@@ -37,6 +37,9 @@ pub struct Measured {
     /// What the tracker reports: the sensor's pose in the tracker's frame,
     /// with noise and quantisation (`tracker_from_sensor`).
     pub measured: Isometry3<f64>,
+    /// The same without noise or quantisation (what a simulated IMU
+    /// senses, through its own sensor model).
+    pub exact: Isometry3<f64>,
 }
 
 struct SensorModel {
@@ -126,6 +129,7 @@ impl TrackerModel {
         Measured {
             truth,
             measured: self.corrupt(exact),
+            exact,
         }
     }
 

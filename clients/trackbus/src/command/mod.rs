@@ -1,6 +1,8 @@
 //! One module per subcommand.
 
+pub mod bridge;
 pub mod eval;
+pub mod filter;
 pub mod latency;
 pub mod record;
 pub mod register;

@@ -242,6 +242,11 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
         for s in &specs {
             println!("  {:<16} {}", s.key, s.program.display());
         }
+        for t in &lab.targets {
+            if let Some(line) = target_filters(&lab, t, bus.as_str()) {
+                println!("  target {:<9} {line}", t.name);
+            }
+        }
         return Ok(());
     }
 
@@ -536,4 +541,38 @@ mod tests {
         let c = Lab::parse(&DEMO_LAB.replace("glasses = true", "glasses = false"), None).unwrap();
         assert_ne!(fusion_fingerprint(&a), fusion_fingerprint(&c));
     }
+}
+
+/// What the fusion service does to a target's samples beyond registration,
+/// for `--check`: the Madgwick filter on a MARG device, the smoothing filter
+/// (and where its unfiltered poses go).
+fn target_filters(
+    lab: &Lab,
+    t: &trackbus_support::lab::Target,
+    bus: &str,
+) -> Option<String> {
+    let marg = lab.device(t.device.as_str()).is_some_and(|d| match d.config.kind() {
+        trackbus_support::lab::DriverKind::Marg => true,
+        trackbus_support::lab::DriverKind::Sim => d.config.sim_options().imu.is_some(),
+        _ => t.config.madgwick.is_some(),
+    });
+    let mut parts = Vec::new();
+    if marg {
+        let m = t.config.madgwick.unwrap_or_default();
+        parts.push(format!(
+            "orientation from MARG samples by Madgwick (beta {}, zeta {}, initial {:?}, {})",
+            m.beta,
+            m.zeta,
+            m.initial,
+            if m.use_mag { "with magnetometer" } else { "IMU only" }
+        ));
+    }
+    if let Some(f) = &t.config.filter {
+        parts.push(format!(
+            "smoothed by {} (lag in the pose stamps; unfiltered poses on {bus}/v1/pose/{}/unfiltered)",
+            f.describe(),
+            t.name
+        ));
+    }
+    (!parts.is_empty()).then(|| parts.join("; "))
 }

@@ -207,6 +207,116 @@ pub struct SimOptions {
     /// Fault injection: every Nth sample carries a quaternion of norm 2 (0 = never).
     #[serde(default)]
     pub non_unit_every: u64,
+    /// Where motion time 0 is: `start` (when this process starts
+    /// streaming, the default) or `monotonic` (`CLOCK_MONOTONIC − epoch_s`,
+    /// the same in every process, so a simulated camera in another process
+    /// sees the same motion at the same instant; see docs/filters.md).
+    #[serde(default)]
+    pub time_base: crate::motion::TimeBase,
+    /// For `time_base = "monotonic"`: the `CLOCK_MONOTONIC` second that is
+    /// motion time 0.
+    #[serde(default)]
+    pub epoch_s: f64,
+    /// Simulate a MARG IMU instead of a 6-DOF tracker: each sensor publishes
+    /// raw gyroscope, accelerometer and magnetometer samples of its body's
+    /// motion (the tracker frame is then the IMU's earth frame, NWU:
+    /// `tracker_from_display` says where north and up are).
+    #[serde(default)]
+    pub imu: Option<SimImu>,
+}
+
+/// `[devices.<id>.sim.imu]`: the sensor model of a simulated MARG IMU (see
+/// `trackbus_filters::generate`). Defaults are a consumer MEMS part like
+/// seed 001's LSM9DS0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimImu {
+    /// Constant gyroscope bias per axis, °/s.
+    #[serde(default = "default_gyro_bias")]
+    pub gyro_bias_deg_s: [f64; 3],
+    /// White gyroscope noise per sample, °/s.
+    #[serde(default = "default_gyro_noise")]
+    pub gyro_noise_deg_s: f64,
+    /// White accelerometer noise per sample and axis, m/s².
+    #[serde(default = "default_accel_noise")]
+    pub accel_noise_m_s2: f64,
+    /// White magnetometer noise per sample and axis, µT.
+    #[serde(default = "default_mag_noise")]
+    pub mag_noise_ut: f64,
+    /// Strength of the earth's field, µT.
+    #[serde(default = "default_field")]
+    pub field_ut: f64,
+    /// Dip (inclination) of the field below the horizon, degrees.
+    #[serde(default = "default_dip")]
+    pub dip_deg: f64,
+    /// Magnetometer dropouts: `[start, end)` intervals of motion time,
+    /// seconds, in which samples carry no magnetometer.
+    #[serde(default)]
+    pub mag_dropouts_s: Vec<[f64; 2]>,
+}
+
+fn default_gyro_bias() -> [f64; 3] {
+    [0.5, -0.4, 0.3]
+}
+fn default_gyro_noise() -> f64 {
+    0.3
+}
+fn default_accel_noise() -> f64 {
+    0.03
+}
+fn default_mag_noise() -> f64 {
+    0.3
+}
+fn default_field() -> f64 {
+    49.0
+}
+fn default_dip() -> f64 {
+    66.0
+}
+
+impl Default for SimImu {
+    fn default() -> Self {
+        Self {
+            gyro_bias_deg_s: default_gyro_bias(),
+            gyro_noise_deg_s: default_gyro_noise(),
+            accel_noise_m_s2: default_accel_noise(),
+            mag_noise_ut: default_mag_noise(),
+            field_ut: default_field(),
+            dip_deg: default_dip(),
+            mag_dropouts_s: Vec::new(),
+        }
+    }
+}
+
+impl SimImu {
+    /// Problems a parser cannot see.
+    pub fn problems(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for (name, v) in [
+            ("gyro_noise_deg_s", self.gyro_noise_deg_s),
+            ("accel_noise_m_s2", self.accel_noise_m_s2),
+            ("mag_noise_ut", self.mag_noise_ut),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                out.push(format!("imu.{name} = {v} must be a finite number >= 0"));
+            }
+        }
+        if !(self.field_ut.is_finite() && self.field_ut > 0.0 && self.field_ut < 1e4) {
+            out.push(format!("imu.field_ut = {} must be > 0 (25 to 65 on earth)", self.field_ut));
+        }
+        if !(self.dip_deg.is_finite() && self.dip_deg.abs() <= 90.0) {
+            out.push(format!("imu.dip_deg = {} must be within ±90", self.dip_deg));
+        }
+        if self.gyro_bias_deg_s.iter().any(|b| !(b.is_finite() && b.abs() < 1000.0)) {
+            out.push("imu.gyro_bias_deg_s must be finite numbers below 1000 °/s".to_owned());
+        }
+        for [a, b] in &self.mag_dropouts_s {
+            if !(a.is_finite() && b.is_finite() && a < b) {
+                out.push(format!("imu.mag_dropouts_s: [{a}, {b}] is not an interval (start < end)"));
+            }
+        }
+        out
+    }
 }
 
 fn default_sensors() -> Vec<SimSensor> {
@@ -226,6 +336,9 @@ impl Default for SimOptions {
             seed: 0,
             nan_every: 0,
             non_unit_every: 0,
+            time_base: crate::motion::TimeBase::default(),
+            epoch_s: 0.0,
+            imu: None,
         }
     }
 }
@@ -258,6 +371,12 @@ impl SimOptions {
                 "dropout = {} must be between 0 and 1",
                 self.dropout
             ));
+        }
+        if let Some(imu) = &self.imu {
+            out.extend(imu.problems());
+        }
+        if !self.epoch_s.is_finite() {
+            out.push(format!("epoch_s = {} must be a finite number", self.epoch_s));
         }
         if !self.tracker_from_display.is_finite() {
             out.push("tracker_from_display holds a non-finite number".to_owned());
