@@ -40,7 +40,7 @@
 // an enum of the header changes incompatibly; check
 // `trackbus_abi_version() == TRACKBUS_ABI_VERSION` at start-up to catch a
 // program built against one header and run with another library.
-#define TRACKBUS_ABI_VERSION 1
+#define TRACKBUS_ABI_VERSION 2
 
 // What a call returns. `TRACKBUS_OK` is 0; on any other value
 // `trackbus_last_error_message()` says what happened, in words.
@@ -175,8 +175,18 @@ typedef struct TrackbusPose {
   float interocular_m;
   // How many source samples the pose was computed from.
   uint32_t source_count;
-  // The clock domain of the stamps (0: this host's CLOCK_MONOTONIC).
+  // The clock domain the stamps came from: 0 for a pose of this host's
+  // fusion service; for a pose that came over the network through a
+  // bridge the origin host's domain (its stamps are already converted
+  // into this host's CLOCK_MONOTONIC).
   uint32_t clock;
+  // When the exporting bridge on the origin host took the pose off its
+  // bus (this host's clock); 0 unless the pose came over the network.
+  uint64_t t_bridge_out_nanos;
+  // When the importing bridge published the pose on this bus; 0 unless
+  // the pose came over the network (the network hop is
+  // `t_bridge_in_nanos - t_bridge_out_nanos`).
+  uint64_t t_bridge_in_nanos;
 } TrackbusPose;
 
 // Eye positions in the display frame, metres.

@@ -95,7 +95,7 @@ fn csharp_structs_have_the_layout_of_the_library() {
         age_nanos, stale_after_nanos, seq, fusion_session, t_sample_nanos, t_driver_read_nanos,
         t_publish_nanos, t_fusion_in_nanos, t_fusion_out_nanos, transit_nanos, t_read_nanos,
         t_pose_nanos, horizon_nanos, source_seq, source_session, state, contributors, quality,
-        interocular_m, source_count, clock);
+        interocular_m, source_count, clock, t_bridge_out_nanos, t_bridge_in_nanos);
     let eyes = offsets!(TrackbusEyes;
         left_x_m, left_y_m, left_z_m, right_x_m, right_y_m, right_z_m);
     let mut want = vec![format!("size Pose {}", size_of::<TrackbusPose>())];
