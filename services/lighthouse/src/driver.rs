@@ -43,6 +43,9 @@ pub struct Output {
     pub publisher: RawPublisher<ipc::Service>,
     /// Ground truth, with the model's truth at a board time (seconds).
     pub truth: Option<(TruthPublisher, TruthAt)>,
+    /// The serial parser's counters, for the summary line (set by the
+    /// serial loop).
+    pub wire: Option<crate::wire::WireCounters>,
     options: LighthouseOptions,
     device: Name,
     state: State,
@@ -72,6 +75,7 @@ impl Output {
         Self {
             publisher,
             truth: None,
+            wire: None,
             options,
             device,
             state: State::Starting,
@@ -190,6 +194,9 @@ impl Output {
                 lost_hits = a.lost_hits,
                 missing_end = a.missing_end,
                 other_station = pipeline.other_station(),
+                crc_errors = self.wire.map(|w| w.crc_errors),
+                truncated = self.wire.map(|w| w.truncated),
+                skipped_bytes = self.wire.map(|w| w.skipped_bytes),
                 lost_on_bus = self.publisher.lost_on_bus(),
                 "summary"
             );

@@ -417,6 +417,7 @@ fn run_serial(
                     let t_read = now_nanos();
                     frames.clear();
                     parser.push(&buf[..n], t_read, &mut frames);
+                    out.wire = Some(parser.counters());
                     for f in &frames {
                         if let Some(rep) = pipeline.push(f, t_read) {
                             out.on_report(&rep, t_read, &pipeline);

@@ -350,6 +350,7 @@ impl Solver {
             .filter(|(t, _)| (t_s - t).abs() <= self.memory_s)
             .map(|(_, pose)| pose);
 
+        let refine = usable.len() > 3 || usable.iter().any(|o| o.h.is_none() || o.v.is_none());
         // Starting points: the equal-range estimate, each range in turn
         // halved and doubled, and the previous pose's ranges.
         let mut starts: Vec<[f64; 3]> = Vec::with_capacity(8);
@@ -381,14 +382,24 @@ impl Solver {
         if roots.is_empty() {
             return Err(SolveError::NoSolution);
         }
-        let refine = usable.len() > 3 || usable.iter().any(|o| o.h.is_none() || o.v.is_none());
-        let mut candidates: Vec<Candidate> = Vec::with_capacity(roots.len());
-        for r in &roots {
-            let q: Vec<Vector3<f64>> = (0..3).map(|k| u[k] * r[k]).collect();
-            let Some(mut pose) = kabsch(&p, &q) else {
-                continue;
-            };
+        // The three-point pose of every root, and how well it explains all
+        // the angles before any refinement.
+        let rough: Vec<(Isometry3<f64>, f64)> = roots
+            .iter()
+            .filter_map(|r| {
+                let q: Vec<Vector3<f64>> = (0..3).map(|k| u[k] * r[k]).collect();
+                kabsch(&p, &q).map(|pose| (pose, self.rms(&pose, &usable)))
+            })
+            .collect();
+        let best_rough = rough.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
+        let mut candidates: Vec<Candidate> = Vec::with_capacity(rough.len());
+        for (mut pose, rough_rms) in rough {
             if refine {
+                // Refining costs most of a solve: only the roots that are
+                // near the best before refinement are worth it.
+                if rough_rms > 10.0 * best_rough + 1e-4 {
+                    continue;
+                }
                 pose = self.refine(pose, &usable);
             }
             let rms = self.rms(&pose, &usable);
@@ -566,12 +577,14 @@ impl Solver {
                 self.residuals(&next, obs, &mut r1);
                 let c: f64 = r1.iter().map(|x| x * x).sum();
                 if c < cost {
-                    let small = step.norm() < 1e-12;
+                    // Go on while the cost still falls by more than a
+                    // millionth (noise-free data converges to ~1e-30).
+                    let worth = cost - c > 1e-6 * cost && step.norm() > 1e-12;
                     pose = next;
                     cost = c;
                     std::mem::swap(&mut r0, &mut r1);
                     lambda = (lambda * 0.3).max(1e-9);
-                    improved = !small;
+                    improved = worth;
                     break;
                 }
                 lambda *= 10.0;
