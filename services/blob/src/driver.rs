@@ -16,6 +16,8 @@ use crate::identity::{Assigned, LedTracker, LostBecause};
 use crate::pipeline::{FrameStats, Pipeline, PipelineConfig};
 
 /// What became of one frame.
+// A good frame carries its sample by value: it goes to the bus next.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Outcome {
     /// The LEDs, in identity order, to publish.
@@ -102,6 +104,7 @@ impl FrameProcessor {
     }
 
     /// Processes a frame taken at `t_sample_nanos`.
+    #[allow(clippy::needless_range_loop)] // parallel arrays by LED
     pub fn process(&mut self, frame: &GrayFrame, t_sample_nanos: u64) -> Outcome {
         self.counters.frames += 1;
         let mut found = [[0.0f64; 2]; MAX_LEDS];

@@ -21,6 +21,9 @@
 //!   prediction. Each restart is counted (`reacquired` in the driver's
 //!   summary) so a lab sees how often identity could have changed.
 
+// Positions, velocities and predictions are parallel arrays by LED.
+#![allow(clippy::needless_range_loop)]
+
 use trackbus_support::lab::blob::MAX_LEDS;
 
 /// How a frame's blobs were given their LED numbers.
@@ -191,7 +194,13 @@ fn dist2(a: [f64; 2], b: [f64; 2]) -> f64 {
 
 /// Every ordering of `0..n`.
 fn permutations(n: usize) -> Vec<[u8; MAX_LEDS]> {
-    fn go(k: usize, n: usize, cur: &mut [u8; MAX_LEDS], used: &mut [bool; MAX_LEDS], out: &mut Vec<[u8; MAX_LEDS]>) {
+    fn go(
+        k: usize,
+        n: usize,
+        cur: &mut [u8; MAX_LEDS],
+        used: &mut [bool; MAX_LEDS],
+        out: &mut Vec<[u8; MAX_LEDS]>,
+    ) {
         if k == n {
             out.push(*cur);
             return;
@@ -252,7 +261,11 @@ mod tests {
             let led_a = [cx - r * a.cos(), cy - r * a.sin()];
             let led_b = [cx + r * a.cos(), cy + r * a.sin()];
             // Detections come in any order.
-            let at = if k % 3 == 0 { [led_b, led_a] } else { [led_a, led_b] };
+            let at = if k % 3 == 0 {
+                [led_b, led_a]
+            } else {
+                [led_a, led_b]
+            };
             let (o, how) = t.assign(k * 16_667 * 1000, &at);
             let led0 = at[o[0]];
             let is_a = dist2(led0, led_a) < 1e-9;
@@ -330,7 +343,12 @@ mod tests {
         for k in 1..200u64 {
             let p = pts(0.1 + 0.03 * k as f64);
             // Shuffle the detection order.
-            let s = [p[(k as usize) % 4], p[(k as usize + 1) % 4], p[(k as usize + 2) % 4], p[(k as usize + 3) % 4]];
+            let s = [
+                p[(k as usize) % 4],
+                p[(k as usize + 1) % 4],
+                p[(k as usize + 2) % 4],
+                p[(k as usize + 3) % 4],
+            ];
             let (o, how) = t.assign(k * 16 * MS, &s);
             assert_eq!(how, Assigned::Tracked);
             for led in 0..4 {

@@ -152,9 +152,9 @@ pub fn decode_pgm(bytes: &[u8], frame: &mut GrayFrame) -> Result<(), ImageError>
         frame.resize(w, hgt);
         let out = frame.data_mut();
         for (i, px) in out.iter_mut().enumerate() {
-            let v = h
-                .number("")
-                .map_err(|_| ImageError::PgmData(format!("pixel {i} of {n} missing or not a number")))?;
+            let v = h.number("").map_err(|_| {
+                ImageError::PgmData(format!("pixel {i} of {n} missing or not a number"))
+            })?;
             if v > maxval {
                 return Err(ImageError::PgmData(format!(
                     "pixel {i} is {v}, above maxval {maxval}"
@@ -209,12 +209,10 @@ pub fn decode_png(bytes: &[u8], frame: &mut GrayFrame) -> Result<(), ImageError>
         let info = reader.info();
         check_size(u64::from(info.width), u64::from(info.height))?
     };
-    let size = reader
-        .output_buffer_size()
-        .ok_or(ImageError::Size {
-            width: u64::from(w),
-            height: u64::from(h),
-        })?;
+    let size = reader.output_buffer_size().ok_or(ImageError::Size {
+        width: u64::from(w),
+        height: u64::from(h),
+    })?;
     let mut buf = vec![0u8; size];
     let out = reader.next_frame(&mut buf)?;
     let channels = out.color_type.samples();
@@ -368,7 +366,10 @@ mod tests {
         std::fs::write(&p, b"P5 3 3 255\n12").unwrap();
         let e = read(&p, &mut GrayFrame::default()).unwrap_err();
         let msg = format!("{e}: {}", std::error::Error::source(&e).unwrap());
-        assert!(msg.contains("bad.pgm") && msg.contains("2 bytes of pixels"), "{msg}");
+        assert!(
+            msg.contains("bad.pgm") && msg.contains("2 bytes of pixels"),
+            "{msg}"
+        );
         let e = read(&dir.join("missing.png"), &mut GrayFrame::default()).unwrap_err();
         assert!(e.to_string().contains("missing.png"));
         std::fs::remove_dir_all(&dir).unwrap();

@@ -8,11 +8,11 @@
 //! - [`identity`]: which blob is which LED, frame after frame;
 //! - [`image`]: PGM and PNG files;
 
+pub mod driver;
 pub mod frame;
 pub mod identity;
-pub mod pipeline;
 pub mod image;
-pub mod driver;
+pub mod pipeline;
 pub mod sim;
 pub mod source;
 pub mod v4l2;

@@ -12,7 +12,9 @@ use trackbus_blob::frame::GrayFrame;
 use trackbus_blob::sim::{SimCamera, SimTruth};
 use trackbus_blob::source::{FilesSource, FrameSource, SimSource, SourceError};
 use trackbus_blob::v4l2::V4l2Source;
-use trackbus_schema::{Blob, Blobs, MAX_BLOBS, Measurement, Pose6, RawHeader, RawSample, now_nanos};
+use trackbus_schema::{
+    Blob, Blobs, MAX_BLOBS, Measurement, Pose6, RawHeader, RawSample, now_nanos,
+};
 use trackbus_support::lab::blob::{BlobOptions, FrameSource as SourceKind};
 use trackbus_support::{
     DriverArgs, DriverKind, RawPublisher, Shutdown, Stamps, Summary, driver_node_name, join,
@@ -118,8 +120,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 .as_ref()
                 .context("source = \"files\" needs a [files] table")?;
             Box::new(
-                FilesSource::new(files, &base_dir, rate_hz)
-                    .map_err(|e| anyhow::anyhow!("{e}"))?,
+                FilesSource::new(files, &base_dir, rate_hz).map_err(|e| anyhow::anyhow!("{e}"))?,
             )
         }
         SourceKind::V4l2 => Box::new(V4l2Source::new(
@@ -201,7 +202,15 @@ fn run(args: &Args) -> anyhow::Result<()> {
             Outcome::TooFew { .. } | Outcome::TooMany { .. } | Outcome::Overloaded => {}
         }
         if let (Some(truth_pub), Some(t)) = (&truth, &captured.truth) {
-            publish_truth(truth_pub, &publisher, setup.device_id, seq, stamps, t, &frame);
+            publish_truth(
+                truth_pub,
+                &publisher,
+                setup.device_id,
+                seq,
+                stamps,
+                t,
+                &frame,
+            );
         }
         if let Some(rate) = summary.due() {
             let c = processor.counters();

@@ -109,15 +109,16 @@ impl SimCamera {
 
     /// The hand's pose at motion time `t_s`.
     pub fn hand(&self, t_s: f64) -> Isometry3<f64> {
-        motion::path_pose(&self.o.hand, t_s, self.script.as_ref(), &self.tremor)
-            .unwrap_or_else(|| {
+        motion::path_pose(&self.o.hand, t_s, self.script.as_ref(), &self.tremor).unwrap_or_else(
+            || {
                 // Refused by the options' check; hold still if it comes anyway.
                 Isometry3::translation(
                     self.o.hand.center_m[0],
                     self.o.hand.center_m[1],
                     self.o.hand.center_m[2],
                 )
-            })
+            },
+        )
     }
 
     /// Projection of a display point: pixels and depth; `None` behind the
@@ -235,7 +236,11 @@ impl SimCamera {
                 }
                 let add = acc / (SUB * SUB) as f64;
                 let old = f64::from(frame.get(x as u32, y as u32));
-                frame.set(x as u32, y as u32, (old + add).round().clamp(0.0, 255.0) as u8);
+                frame.set(
+                    x as u32,
+                    y as u32,
+                    (old + add).round().clamp(0.0, 255.0) as u8,
+                );
             }
         }
     }
@@ -265,12 +270,21 @@ mod tests {
         // The default camera is 0.5 m above (0, 0, 0.5), looking down, image
         // up towards the screen (display −z), image right = display +x.
         let (uv, z) = cam.project(&Point3::new(0.0, 0.0, 0.5)).unwrap();
-        assert!((uv[0] - 160.0).abs() < 1e-9 && (uv[1] - 120.0).abs() < 1e-9, "{uv:?}");
+        assert!(
+            (uv[0] - 160.0).abs() < 1e-9 && (uv[1] - 120.0).abs() < 1e-9,
+            "{uv:?}"
+        );
         assert!((z - 0.5).abs() < 1e-12);
         let (uv, _) = cam.project(&Point3::new(0.05, 0.0, 0.5)).unwrap();
-        assert!((uv[0] - (160.0 + 300.0 * 0.05 / 0.5)).abs() < 1e-9, "{uv:?}");
+        assert!(
+            (uv[0] - (160.0 + 300.0 * 0.05 / 0.5)).abs() < 1e-9,
+            "{uv:?}"
+        );
         let (uv, _) = cam.project(&Point3::new(0.0, 0.0, 0.55)).unwrap();
-        assert!((uv[1] - (120.0 + 300.0 * 0.05 / 0.5)).abs() < 1e-9, "{uv:?}");
+        assert!(
+            (uv[1] - (120.0 + 300.0 * 0.05 / 0.5)).abs() < 1e-9,
+            "{uv:?}"
+        );
         // Above the camera: not seen.
         assert!(cam.project(&Point3::new(0.0, 0.6, 0.5)).is_none());
     }
@@ -358,7 +372,10 @@ mod tests {
                 three += 1;
             }
         }
-        assert!(three >= 15, "{three} of 20 frames had the stray as a third blob");
+        assert!(
+            three >= 15,
+            "{three} of 20 frames had the stray as a third blob"
+        );
     }
 
     #[test]

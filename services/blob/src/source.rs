@@ -99,7 +99,9 @@ impl FrameSource for SimSource {
         }
         let t_read = now_nanos();
         let t_sample = match self.options.time_base {
-            TimeBase::Start => t_read.saturating_sub(self.latency_nanos).max(self.start_nanos),
+            TimeBase::Start => t_read
+                .saturating_sub(self.latency_nanos)
+                .max(self.start_nanos),
             TimeBase::Monotonic => t_read.saturating_sub(self.latency_nanos),
         };
         let truth = self.camera.render(self.motion_time_s(t_sample), frame);
@@ -342,7 +344,10 @@ mod tests {
         let mut s = FilesSource::new(&o, Path::new("/"), 1000.0).unwrap();
         let stop = Shutdown::manual();
         let mut f = GrayFrame::default();
-        assert!(matches!(s.next(&mut f, &stop), Err(SourceError::BadFrame(_))));
+        assert!(matches!(
+            s.next(&mut f, &stop),
+            Err(SourceError::BadFrame(_))
+        ));
         assert!(matches!(s.next(&mut f, &stop), Err(SourceError::Fatal(_))));
 
         let d2 = dir("loop");

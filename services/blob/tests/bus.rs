@@ -35,8 +35,14 @@ impl Driver {
             .expect("spawn trackbus-blob");
         let log = Arc::new(Mutex::new(String::new()));
         for pipe in [
-            child.stderr.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
-            child.stdout.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
+            child
+                .stderr
+                .take()
+                .map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
+            child
+                .stdout
+                .take()
+                .map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
         ]
         .into_iter()
         .flatten()
@@ -136,7 +142,11 @@ fn simulated_camera_publishes_blobs_matching_the_truth() {
         .open_or_create()
         .unwrap();
     let _event = node.service_builder(&raw).event().open_or_create().unwrap();
-    let raw_sub = service.subscriber_builder().buffer_size(4096).create().unwrap();
+    let raw_sub = service
+        .subscriber_builder()
+        .buffer_size(4096)
+        .create()
+        .unwrap();
 
     let mut driver = Driver::spawn(&[
         "--config",
@@ -157,7 +167,11 @@ fn simulated_camera_publishes_blobs_matching_the_truth() {
         {
             break s.subscriber_builder().buffer_size(1024).create().unwrap();
         }
-        assert!(Instant::now() < deadline, "no truth service:\n{}", driver.log());
+        assert!(
+            Instant::now() < deadline,
+            "no truth service:\n{}",
+            driver.log()
+        );
         std::thread::sleep(Duration::from_millis(10));
     };
 
@@ -225,8 +239,8 @@ fn simulated_camera_publishes_blobs_matching_the_truth() {
             None => map = Some(m),
             Some(want) => assert_eq!(m, want, "LED identities swapped at seq {}", h.seq),
         }
-        for i in 0..2 {
-            let e = d(i, m[i]);
+        for (i, &mi) in m.iter().enumerate() {
+            let e = d(i, mi);
             worst = worst.max(e);
             sum2 += e * e;
             n += 1;
@@ -290,7 +304,14 @@ fn bad_options_are_clear_errors() {
     ] {
         std::fs::write(&lab, text).unwrap();
         let out = Command::new(BIN)
-            .args(["--config", lab.to_str().unwrap(), "--device-id", "cam", "--bus", "bl-none"])
+            .args([
+                "--config",
+                lab.to_str().unwrap(),
+                "--device-id",
+                "cam",
+                "--bus",
+                "bl-none",
+            ])
             .output()
             .unwrap();
         assert!(!out.status.success());
@@ -299,12 +320,25 @@ fn bad_options_are_clear_errors() {
     }
     let out = Command::new(BIN).arg("--help").output().unwrap();
     let help = String::from_utf8_lossy(&out.stdout);
-    for s in ["--device-id", "--config", "--check", "V4L2", "PGM/PNG", "docs/blob.md"] {
+    for s in [
+        "--device-id",
+        "--config",
+        "--check",
+        "V4L2",
+        "PGM/PNG",
+        "docs/blob.md",
+    ] {
         assert!(help.contains(s), "{s} not in --help:\n{help}");
     }
     std::fs::write(&lab, "[devices.cam]\ndriver = \"blob\"\n").unwrap();
     let out = Command::new(BIN)
-        .args(["--config", lab.to_str().unwrap(), "--device-id", "cam", "--check"])
+        .args([
+            "--config",
+            lab.to_str().unwrap(),
+            "--device-id",
+            "cam",
+            "--check",
+        ])
         .output()
         .unwrap();
     assert!(out.status.success());

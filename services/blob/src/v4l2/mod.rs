@@ -79,10 +79,18 @@ impl Offers for Enumerate {
                     out.push(SizeOffer::Stepwise {
                         min_w: s.u[0],
                         max_w: s.u[1],
-                        step_w: if s.type_ == FRMSIZE_TYPE_CONTINUOUS { 1 } else { s.u[2] },
+                        step_w: if s.type_ == FRMSIZE_TYPE_CONTINUOUS {
+                            1
+                        } else {
+                            s.u[2]
+                        },
                         min_h: s.u[3],
                         max_h: s.u[4],
-                        step_h: if s.type_ == FRMSIZE_TYPE_CONTINUOUS { 1 } else { s.u[5] },
+                        step_h: if s.type_ == FRMSIZE_TYPE_CONTINUOUS {
+                            1
+                        } else {
+                            s.u[5]
+                        },
                     });
                     break;
                 }
@@ -135,7 +143,12 @@ impl Camera {
         let path = CString::new(o.device.as_os_str().as_bytes())
             .map_err(|_| SourceError::Fatal("the device path holds a NUL byte".into()))?;
         // SAFETY: a valid C string; the result is checked.
-        let raw = unsafe { libc::open(path.as_ptr(), libc::O_RDWR | libc::O_NONBLOCK | libc::O_CLOEXEC) };
+        let raw = unsafe {
+            libc::open(
+                path.as_ptr(),
+                libc::O_RDWR | libc::O_NONBLOCK | libc::O_CLOEXEC,
+            )
+        };
         if raw < 0 {
             return Err(io(
                 &format!("cannot open {}", o.device.display()),
@@ -251,7 +264,9 @@ impl Camera {
         unsafe { ioctl(r, VIDIOC_REQBUFS, &mut req) }
             .map_err(|e| io("cannot get capture buffers", e))?;
         if req.count == 0 {
-            return Err(SourceError::Device("the camera gave no capture buffers".into()));
+            return Err(SourceError::Device(
+                "the camera gave no capture buffers".into(),
+            ));
         }
         for index in 0..req.count {
             let mut b: Buffer = zeroed();
@@ -259,7 +274,8 @@ impl Camera {
             b.type_ = BUF_TYPE_VIDEO_CAPTURE;
             b.memory = MEMORY_MMAP;
             // SAFETY: a Buffer for VIDIOC_QUERYBUF.
-            unsafe { ioctl(r, VIDIOC_QUERYBUF, &mut b) }.map_err(|e| io("cannot query a buffer", e))?;
+            unsafe { ioctl(r, VIDIOC_QUERYBUF, &mut b) }
+                .map_err(|e| io("cannot query a buffer", e))?;
             // SAFETY: mapping the buffer the driver described, read only.
             let p = unsafe {
                 libc::mmap(
@@ -280,7 +296,8 @@ impl Camera {
         }
         let mut t = BUF_TYPE_VIDEO_CAPTURE as i32;
         // SAFETY: an int for VIDIOC_STREAMON.
-        unsafe { ioctl(r, VIDIOC_STREAMON, &mut t) }.map_err(|e| io("cannot start streaming", e))?;
+        unsafe { ioctl(r, VIDIOC_STREAMON, &mut t) }
+            .map_err(|e| io("cannot start streaming", e))?;
         Ok(())
     }
 
@@ -340,7 +357,8 @@ impl Camera {
             let t_read = now_nanos();
             let result = self.take(&b, frame, t_read);
             // SAFETY: giving the same buffer back with VIDIOC_QBUF.
-            unsafe { ioctl(r, VIDIOC_QBUF, &mut b) }.map_err(|e| io("cannot requeue a buffer", e))?;
+            unsafe { ioctl(r, VIDIOC_QBUF, &mut b) }
+                .map_err(|e| io("cannot requeue a buffer", e))?;
             match result {
                 Some(c) => return Ok(Some(c)),
                 None => continue,

@@ -94,9 +94,7 @@ impl Choice {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum NegotiateError {
     /// The camera offers no format the driver decodes.
-    #[error(
-        "the camera offers {offered}; the driver reads GREY, YUYV and UYVY{mjpeg}"
-    )]
+    #[error("the camera offers {offered}; the driver reads GREY, YUYV and UYVY{mjpeg}")]
     NoUsableFormat {
         /// What it offers.
         offered: String,
@@ -193,7 +191,8 @@ pub fn best_interval(offers: &[IntervalOffer], fps: f64) -> Option<(u32, u32)> {
             }
         };
         let cost = (secs(cand) - want).abs();
-        if best.is_none_or(|(b, c)| cost < c - 1e-12 || (cost <= c + 1e-12 && secs(cand) < secs(b))) {
+        if best.is_none_or(|(b, c)| cost < c - 1e-12 || (cost <= c + 1e-12 && secs(cand) < secs(b)))
+        {
             best = Some((cand, cost));
         }
     }
@@ -210,7 +209,11 @@ pub fn negotiate(cam: &mut impl Offers, want: &Want) -> Result<Choice, Negotiate
         if offered.is_empty() {
             "no formats".to_owned()
         } else {
-            offered.iter().map(|f| fourcc_str(*f)).collect::<Vec<_>>().join(", ")
+            offered
+                .iter()
+                .map(|f| fourcc_str(*f))
+                .collect::<Vec<_>>()
+                .join(", ")
         }
     };
     let candidates: Vec<u32> = match wanted_fourcc(want.format) {
@@ -221,7 +224,11 @@ pub fn negotiate(cam: &mut impl Offers, want: &Want) -> Result<Choice, Negotiate
                 offered: names(),
             });
         }
-        None => DECODABLE.iter().copied().filter(|f| offered.contains(f)).collect(),
+        None => DECODABLE
+            .iter()
+            .copied()
+            .filter(|f| offered.contains(f))
+            .collect(),
     };
     if candidates.is_empty() {
         return Err(NegotiateError::NoUsableFormat {
@@ -271,7 +278,9 @@ pub fn negotiate(cam: &mut impl Offers, want: &Want) -> Result<Choice, Negotiate
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DecodeError {
     /// Fewer bytes than the format and size need.
-    #[error("frame of {got} bytes; {need} needed for {width}×{height} {format} at {stride} bytes per line")]
+    #[error(
+        "frame of {got} bytes; {need} needed for {width}×{height} {format} at {stride} bytes per line"
+    )]
     Short {
         /// Bytes in the buffer.
         got: usize,
@@ -460,7 +469,10 @@ mod tests {
             formats: vec![
                 (
                     PIX_FMT_MJPEG,
-                    vec![SizeOffer::Discrete(1280, 720), SizeOffer::Discrete(640, 480)],
+                    vec![
+                        SizeOffer::Discrete(1280, 720),
+                        SizeOffer::Discrete(640, 480),
+                    ],
                     vec![IntervalOffer::Discrete(1, 30)],
                 ),
                 (
@@ -470,7 +482,10 @@ mod tests {
                         SizeOffer::Discrete(640, 480),
                         SizeOffer::Discrete(352, 288),
                     ],
-                    vec![IntervalOffer::Discrete(1, 10), IntervalOffer::Discrete(1, 30)],
+                    vec![
+                        IntervalOffer::Discrete(1, 10),
+                        IntervalOffer::Discrete(1, 30),
+                    ],
                 ),
             ],
         }
@@ -585,7 +600,9 @@ mod tests {
                 uyvy[y * 16 + 2 * x + 1] = luma(x, y);
             }
         }
-        let want: Vec<u8> = (0..2).flat_map(|y| (0..3).map(move |x| luma(x, y))).collect();
+        let want: Vec<u8> = (0..2)
+            .flat_map(|y| (0..3).map(move |x| luma(x, y)))
+            .collect();
         let mut f = GrayFrame::default();
         for (fmt, data, stride) in [
             (PIX_FMT_GREY, &grey, 8),
@@ -615,11 +632,20 @@ mod tests {
             (49_990_000_000, StampSource::KernelStartOfExposure)
         );
         assert_eq!(
-            sample_time(BUF_FLAG_TIMESTAMP_MONOTONIC, 49, 990_000, t_read, -8_000_000),
+            sample_time(
+                BUF_FLAG_TIMESTAMP_MONOTONIC,
+                49,
+                990_000,
+                t_read,
+                -8_000_000
+            ),
             (49_982_000_000, StampSource::KernelEndOfFrame)
         );
         // Offset never pushes it past the read.
-        assert_eq!(sample_time(mono_soe, 49, 990_000, t_read, 50_000_000).0, t_read);
+        assert_eq!(
+            sample_time(mono_soe, 49, 990_000, t_read, 50_000_000).0,
+            t_read
+        );
         // Not monotonic, in the future, too old, garbage: the read time.
         for (flags, s, us) in [
             (0, 49, 990_000),

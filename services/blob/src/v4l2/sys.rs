@@ -251,8 +251,7 @@ pub const VIDIOC_G_PARM: u64 = ioc(IOC_READ | IOC_WRITE, 21, size_of::<StreamPar
 pub const VIDIOC_S_PARM: u64 = ioc(IOC_READ | IOC_WRITE, 22, size_of::<StreamParm>());
 pub const VIDIOC_S_CTRL: u64 = ioc(IOC_READ | IOC_WRITE, 28, size_of::<Control>());
 pub const VIDIOC_ENUM_FRAMESIZES: u64 = ioc(IOC_READ | IOC_WRITE, 74, size_of::<FrmSizeEnum>());
-pub const VIDIOC_ENUM_FRAMEINTERVALS: u64 =
-    ioc(IOC_READ | IOC_WRITE, 75, size_of::<FrmIvalEnum>());
+pub const VIDIOC_ENUM_FRAMEINTERVALS: u64 = ioc(IOC_READ | IOC_WRITE, 75, size_of::<FrmIvalEnum>());
 
 /// Camera control ids by the names lab.toml accepts.
 pub const CONTROLS: [(&str, u32); 9] = [

@@ -662,10 +662,16 @@ mod tests {
                 "source = \"v4l2\"\n[sim]\nwidth = 10",
                 "a [blob.sim] table but source",
             ),
-            ("[sim]\nleds_m = [[0.0, 0.0, 0.0]]", "has 1 LEDs but leds = 2"),
+            (
+                "[sim]\nleds_m = [[0.0, 0.0, 0.0]]",
+                "has 1 LEDs but leds = 2",
+            ),
             ("[sim]\nfx_px = -1.0", "sim.fx_px"),
             ("[sim]\nstray = 2.0", "sim.stray"),
-            ("[sim]\nhand = { trajectory = \"random-walk\" }", "random-walk"),
+            (
+                "[sim]\nhand = { trajectory = \"random-walk\" }",
+                "random-walk",
+            ),
             ("[sim]\nhand = { period_s = 0.0 }", "hand.period_s"),
             ("[sim]\nocclude_for_s = 1.0\nocclude_led = 5", "occlude_led"),
             ("source = \"v4l2\"\n[v4l2]\nwidth = 0", "v4l2.width"),
