@@ -55,6 +55,6 @@ pub use raw::{
 };
 pub use slot::{PoseSlot, SlotRead};
 pub use status::{
-    BusStatus, DeviceState, DeviceStatus, MAX_DEVICES, MAX_TARGETS, RejectReason,
-    TARGET_SENSOR_SILENT, TARGET_UNREGISTERED, TargetStatus,
+    BusStatus, DeviceState, DeviceStatus, DriverReport, MAX_DEVICES, MAX_TARGETS, REPORT_MESSAGE,
+    RejectReason, TARGET_SENSOR_SILENT, TARGET_UNREGISTERED, TargetStatus,
 };

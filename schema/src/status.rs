@@ -141,6 +141,77 @@ pub const TARGET_SENSOR_SILENT: u32 = 1;
 /// system of the target's device (raw tracker coordinates are published).
 pub const TARGET_UNREGISTERED: u32 = 2;
 
+/// Bytes of [`DriverReport::message`].
+pub const REPORT_MESSAGE: usize = 400;
+
+/// A driver's own word on how it is doing, on `<bus>/v1/driver/<device>`
+/// (latest value, about every 250 ms): its newest warning or error, which
+/// the fusion service cannot know (a VRPN server that has no such tracker,
+/// a serial port that cannot be opened). Read by `trackbus status`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("trackbus::DriverReport/v1")]
+pub struct DriverReport {
+    /// Device id.
+    pub device: Name,
+    /// Pid of the driver.
+    pub pid: u32,
+    /// Level of the newest problem: 0 none, 1 warning, 2 error.
+    pub level: u32,
+    /// When the report was made.
+    pub t_nanos: u64,
+    /// When the newest problem was logged (0: none).
+    pub t_problem_nanos: u64,
+    /// Warnings and errors logged since the driver started.
+    pub problems: u64,
+    /// The newest problem, UTF-8, NUL-padded (cut at a character boundary).
+    pub message: [u8; REPORT_MESSAGE],
+}
+
+impl DriverReport {
+    /// A report of `device` with no problem.
+    pub fn new(device: Name) -> Self {
+        Self {
+            device,
+            pid: 0,
+            level: 0,
+            t_nanos: 0,
+            t_problem_nanos: 0,
+            problems: 0,
+            message: [0; REPORT_MESSAGE],
+        }
+    }
+
+    /// Stores `text`, cut at a character boundary to fit.
+    pub fn set_message(&mut self, text: &str) {
+        let mut end = text.len().min(REPORT_MESSAGE);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.message = [0; REPORT_MESSAGE];
+        self.message[..end].copy_from_slice(&text.as_bytes()[..end]);
+    }
+
+    /// The message (invalid UTF-8 from a foreign writer is replaced).
+    pub fn message(&self) -> String {
+        let end = self
+            .message
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(REPORT_MESSAGE);
+        String::from_utf8_lossy(&self.message[..end]).into_owned()
+    }
+
+    /// `warning`, `error`, or `none`.
+    pub fn level_str(&self) -> &'static str {
+        match self.level {
+            1 => "warning",
+            2 => "error",
+            _ => "none",
+        }
+    }
+}
+
 /// What the fusion service knows about one device.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]

@@ -197,3 +197,59 @@ fn status_and_latency_read_the_lab_bus_and_show_disabled_unregistered_and_missin
     fusion.terminate(LONG);
     bus.assert_clean();
 }
+
+#[test]
+fn a_vrpn_driver_asking_for_a_tracker_the_server_does_not_have_says_so_in_status() {
+    let bus = TestBus::new("truth-vrpn");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    // trackbus-vrpn-serve serves target t-a as tracker "t-a"; the driver of
+    // device v asks that server for "Wrong".
+    let lab = bus.write(
+        "lab.toml",
+        &format!(
+            "[devices.a]\ndriver = \"sim\"\nrate_hz = 100\n\n[targets.t-a]\ndevice = \"a\"\n\n[outputs.vrpn]\nport = {port}\ntargets = [\"t-a\"]\n\n[devices.v]\ndriver = \"vrpn\"\nrate_hz = 100\n[devices.v.vrpn]\ntracker = \"Wrong@tcp://127.0.0.1:{port}\"\n"
+        ),
+    );
+    let mut up = bus.spawn(
+        "trackbus",
+        &["up", "--no-ui", "--bus", &bus.name, lab.to_str().unwrap()],
+    );
+    let problem = wait_for(
+        Duration::from_secs(60),
+        "device v's problem in status",
+        || {
+            let (code, out, _) = run(
+                &bus,
+                &["status", "--bus", &bus.name, "--json", "--timeout", "1s"],
+            );
+            if code != Some(0) {
+                return None;
+            }
+            let v: Value = serde_json::from_str(&out).ok()?;
+            let d = v["devices"].as_array()?.iter().find(|d| d["id"] == "v")?;
+            let msg = d["last_problem"]["message"].as_str()?.to_owned();
+            msg.contains("no device named")
+                .then_some((d["last_problem"].clone(), msg))
+        },
+    );
+    let (p, msg) = problem;
+    assert_eq!(p["level"], "warning", "{p}");
+    assert!(
+        msg.contains("\"Wrong\"") && msg.contains("\"t-a\""),
+        "{msg}"
+    );
+    // The table says it too, in full.
+    let (_, out, _) = run(&bus, &["status", "--bus", &bus.name]);
+    let line = out
+        .lines()
+        .find(|l| l.starts_with("! device v: its driver's last warning"))
+        .unwrap_or_else(|| panic!("{out}"));
+    assert!(line.contains("check the name before the @"), "{line}");
+    let (status, in_time) = up.terminate(LONG);
+    assert!(in_time && status.unwrap().success(), "{}", up.stderr());
+    bus.assert_clean();
+}

@@ -20,6 +20,7 @@ pub mod motion;
 pub mod pace;
 pub mod port;
 pub mod publish;
+pub mod report;
 pub mod shutdown;
 pub mod stats;
 pub mod summary;

@@ -1,9 +1,82 @@
 //! Tracing setup for trackbus binaries. Libraries only use `tracing`.
 
 use std::io::{IsTerminal, Write};
+use std::sync::Mutex;
 
 use tracing::Span;
 use tracing_subscriber::EnvFilter;
+use tracing_subscriber::layer::SubscriberExt;
+use tracing_subscriber::util::SubscriberInitExt;
+
+/// The newest warning or error this process logged.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Problem {
+    /// 1 warning, 2 error.
+    pub level: u32,
+    /// The message and its fields (`message key=value ...`).
+    pub text: String,
+    /// Monotonic clock when it was logged.
+    pub t_nanos: u64,
+    /// Warnings and errors so far.
+    pub count: u64,
+}
+
+static LAST_PROBLEM: Mutex<Option<Problem>> = Mutex::new(None);
+
+/// The newest warning or error logged through [`init`]'s subscriber (the
+/// driver report on the bus carries it to `trackbus status`).
+pub fn last_problem() -> Option<Problem> {
+    LAST_PROBLEM.lock().ok().and_then(|p| p.clone())
+}
+
+/// Keeps the newest WARN or ERROR event in [`LAST_PROBLEM`].
+struct ProblemLayer;
+
+#[derive(Default)]
+struct ProblemText {
+    message: String,
+    fields: String,
+}
+
+impl tracing::field::Visit for ProblemText {
+    fn record_str(&mut self, field: &tracing::field::Field, value: &str) {
+        if field.name() == "message" {
+            self.message.push_str(value);
+        } else {
+            self.fields.push_str(&format!(" {}={value}", field.name()));
+        }
+    }
+
+    fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+        if field.name() == "message" {
+            self.message.push_str(&format!("{value:?}"));
+        } else {
+            self.fields
+                .push_str(&format!(" {}={value:?}", field.name()));
+        }
+    }
+}
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for ProblemLayer {
+    fn on_event(&self, event: &tracing::Event<'_>, _: tracing_subscriber::layer::Context<'_, S>) {
+        let level = match *event.metadata().level() {
+            tracing::Level::ERROR => 2,
+            tracing::Level::WARN => 1,
+            _ => return,
+        };
+        let mut t = ProblemText::default();
+        event.record(&mut t);
+        if let Ok(mut p) = LAST_PROBLEM.lock() {
+            let count = p.as_ref().map_or(0, |p| p.count) + 1;
+            *p = Some(Problem {
+                level,
+                text: format!("{}{}", t.message, t.fields),
+                t_nanos: trackbus_schema::now_nanos(),
+                count,
+            });
+        }
+    }
+}
 
 /// Environment variable selecting the log format (`text` or `json`); the
 /// launcher sets `json` for the processes it runs.
@@ -51,10 +124,17 @@ pub fn init(service: &'static str, device_id: Option<&str>, format: LogFormat) -
         .log_internal_errors(false)
         .with_target(false);
     let _ = match format {
-        LogFormat::Json => builder.json().flatten_event(true).try_init(),
+        LogFormat::Json => builder
+            .json()
+            .flatten_event(true)
+            .finish()
+            .with(ProblemLayer)
+            .try_init(),
         LogFormat::Text => builder
             .with_ansi(std::io::stderr().is_terminal())
             .compact()
+            .finish()
+            .with(ProblemLayer)
             .try_init(),
     };
     let pid = std::process::id();

@@ -164,6 +164,8 @@ pub struct RawPublisher<S: Service> {
     pending_wake: bool,
     status: Option<Subscriber<S, BusStatus, ()>>,
     lost_on_bus: Option<u64>,
+    /// The driver's newest warning on the bus, for `trackbus status`.
+    _report: crate::report::DriverReporter,
 }
 
 impl<S: Service> std::fmt::Debug for RawPublisher<S> {
@@ -193,6 +195,9 @@ impl<S: Service> RawPublisher<S> {
             detail: e.to_string(),
         })?;
         let service_str = name.to_string();
+        // Reported from the start: while it waits for the fusion service
+        // too, and whatever keeps it from connecting to its device.
+        let report = crate::report::DriverReporter::start(bus, device);
         let mut last_said: Option<Instant> = None;
         let mut transient_until: Option<Instant> = None;
         let service = loop {
@@ -305,6 +310,7 @@ impl<S: Service> RawPublisher<S> {
             pending_wake: false,
             status: open_status(node, bus, shutdown),
             lost_on_bus: None,
+            _report: report,
         })
     }
 

@@ -830,6 +830,9 @@ pub enum Message<'a> {
 pub struct Dispatcher {
     wanted: Vec<u8>,
     senders: Vec<bool>,
+    /// Names of the senders the server described (at most 64), to tell a
+    /// user who asked for a name the server does not have which it has.
+    names: Vec<String>,
     /// `None`: never described.
     types: Vec<Option<Known>>,
 }
@@ -840,6 +843,7 @@ impl Dispatcher {
         Self {
             wanted: wanted.as_bytes().to_vec(),
             senders: Vec::new(),
+            names: Vec::new(),
             types: Vec::new(),
         }
     }
@@ -847,6 +851,12 @@ impl Dispatcher {
     /// True once the server has described the wanted device.
     pub fn knows_device(&self) -> bool {
         self.senders.iter().any(|s| *s)
+    }
+
+    /// The sender (device) names the server described, in order, without
+    /// the server's own connection-control sender.
+    pub fn described_senders(&self) -> &[String] {
+        &self.names
     }
 
     fn set<T: Copy + Default>(v: &mut Vec<T>, id: i32, value: T) {
@@ -868,6 +878,13 @@ impl Dispatcher {
             match m {
                 SystemMessage::SenderDescription { id, name } => {
                     Self::set(&mut self.senders, id, name == self.wanted.as_slice());
+                    let text = String::from_utf8_lossy(name).into_owned();
+                    if self.names.len() < 64
+                        && !text.starts_with("VRPN Control")
+                        && !self.names.contains(&text)
+                    {
+                        self.names.push(text);
+                    }
                 }
                 SystemMessage::TypeDescription { id, name } => {
                     Self::set(&mut self.types, id, Some(Known::of(name)));

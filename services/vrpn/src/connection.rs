@@ -33,6 +33,8 @@ const LOB_RESEND_NANOS: u64 = 1_000_000_000;
 const TICK_NANOS: u64 = 100_000_000;
 /// A session that stayed up this long resets the backoff.
 const HEALTHY_NANOS: u64 = 5_000_000_000;
+/// Connected this long with no report of the wanted device: say why.
+const NO_DATA_WARN_NANOS: u64 = 3_000_000_000;
 /// A repeated connect failure is logged at warn level again after this long.
 const REWARN_NANOS: u64 = 30_000_000_000;
 
@@ -677,6 +679,9 @@ impl<'c> Session<'c> {
         // Bytes that came with the cookie.
         self.take_tcp_frames(now_nanos(), stats, sink)?;
         let mut next_tick = now_nanos();
+        let connected_at = now_nanos();
+        let poses_at_start = stats.poses;
+        let mut said_silent = false;
         loop {
             if shutdown.requested() {
                 return Err(SessionError::Stopped);
@@ -697,6 +702,13 @@ impl<'c> Session<'c> {
             // is not a stall.
             let stalled = now >= stall_at;
             if now >= next_tick {
+                if !said_silent
+                    && stats.poses == poses_at_start
+                    && now.saturating_sub(connected_at) > NO_DATA_WARN_NANOS
+                {
+                    said_silent = true;
+                    self.core.warn_no_data(now.saturating_sub(connected_at));
+                }
                 sink.tick(stats);
                 next_tick = now + TICK_NANOS;
             }
@@ -991,6 +1003,36 @@ fn valid_pose(p: &Pose6) -> bool {
 }
 
 impl Core<'_> {
+    /// Connected for `for_nanos` and not one report of the wanted device:
+    /// the reason, once per connection, as a warning (the launcher's screen
+    /// and `trackbus status` show a driver's last warning).
+    fn warn_no_data(&self, for_nanos: u64) {
+        let wanted = &self.cfg.address.sender;
+        let known = self.dispatcher.described_senders();
+        let secs = for_nanos as f64 / 1e9;
+        if self.dispatcher.knows_device() {
+            tracing::warn!(
+                server = %self.cfg.address,
+                device = %wanted,
+                connected_s = secs,
+                "connected to the VRPN server, which has the device {wanted:?}, but it sent no report of it in {secs:.0} s (is the tracker on and tracking?)"
+            );
+        } else {
+            tracing::warn!(
+                server = %self.cfg.address,
+                device = %wanted,
+                connected_s = secs,
+                announced = ?known,
+                "connected to the VRPN server, but it has no device named {wanted:?}: it announced {} — check the name before the @ in `address`",
+                if known.is_empty() {
+                    "no device".to_owned()
+                } else {
+                    known.iter().map(|n| format!("{n:?}")).collect::<Vec<_>>().join(", ")
+                }
+            );
+        }
+    }
+
     fn next_seq(&mut self) -> u32 {
         let s = self.tcp_seq;
         self.tcp_seq = self.tcp_seq.wrapping_add(1);

@@ -1,5 +1,6 @@
 //! `trackbus status`: the bus as it is, from any terminal.
 
+use std::collections::BTreeMap;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -65,6 +66,59 @@ struct DeviceJson {
     sensors: Vec<u32>,
     age_ms: Option<f64>,
     bus_p50_us: f64,
+    /// The driver's newest warning or error, from its report on the bus
+    /// (`null` when its driver reports none or publishes no report).
+    last_problem: Option<ProblemJson>,
+}
+
+#[derive(Debug, Serialize)]
+struct ProblemJson {
+    /// `warning` or `error`.
+    level: &'static str,
+    /// In full, with its fields.
+    message: String,
+    /// How long ago it was logged, ms.
+    age_ms: f64,
+    /// Warnings and errors the driver logged since it started.
+    count: u64,
+}
+
+/// The newest report of every device's driver that publishes one (waiting
+/// at most two report intervals for the first).
+fn driver_reports(
+    bus: &Bus,
+    name: &trackbus_schema::BusName,
+    s: &BusStatus,
+) -> BTreeMap<String, trackbus_schema::DriverReport> {
+    use trackbus_support::report::{REPORT_INTERVAL, open_report};
+    let subs: Vec<_> = s
+        .devices()
+        .iter()
+        .filter_map(|d| open_report(bus.node(), name, &d.device).map(|r| (d.device, r)))
+        .collect();
+    let mut out = BTreeMap::new();
+    let deadline = std::time::Instant::now() + 2 * REPORT_INTERVAL + Duration::from_millis(100);
+    while out.len() < subs.len() && std::time::Instant::now() < deadline {
+        for (device, sub) in &subs {
+            while let Ok(Some(r)) = sub.receive() {
+                // Only a report of the device asked for is believed.
+                if r.payload().device == *device {
+                    out.insert(device.to_string(), *r.payload());
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    out
+}
+
+fn problem_json(r: &trackbus_schema::DriverReport) -> Option<ProblemJson> {
+    (r.level > 0).then(|| ProblemJson {
+        level: r.level_str(),
+        message: r.message(),
+        age_ms: now_nanos().saturating_sub(r.t_problem_nanos) as f64 / 1e6,
+        count: r.problems,
+    })
 }
 
 #[derive(Debug, Serialize)]
@@ -108,7 +162,11 @@ struct StatusJson {
     targets: Vec<TargetJson>,
 }
 
-fn to_json(bus: &str, s: &BusStatus) -> StatusJson {
+fn to_json(
+    bus: &str,
+    s: &BusStatus,
+    reports: &BTreeMap<String, trackbus_schema::DriverReport>,
+) -> StatusJson {
     let now = now_nanos();
     let age = |t: u64| (t > 0).then(|| now.saturating_sub(t) as f64 / 1e6);
     StatusJson {
@@ -143,6 +201,7 @@ fn to_json(bus: &str, s: &BusStatus) -> StatusJson {
                 sensors: (0..32).filter(|i| d.sensors & (1 << i) != 0).collect(),
                 age_ms: age(d.t_last_nanos),
                 bus_p50_us: d.bus_p50_nanos as f64 / 1e3,
+                last_problem: reports.get(d.device.as_str()).and_then(problem_json),
             })
             .collect(),
         targets: s
@@ -346,6 +405,11 @@ pub fn run(args: StatusArgs) -> anyhow::Result<()> {
     };
     let bus_name = args.bus.resolve(lab.as_ref()).context("invalid bus name")?;
     let bus = Bus::open_as(bus_name.as_str(), "status")?;
+    let shutdown = if args.watch {
+        Some(trackbus_support::Shutdown::install().context("cannot install the signal handler")?)
+    } else {
+        None
+    };
     // Screen codes only for a terminal: `status --watch | head` gets text.
     let redraw = args.watch && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut reader = match bus.status() {
@@ -358,7 +422,8 @@ pub fn run(args: StatusArgs) -> anyhow::Result<()> {
         };
         let bridge_list = bridges(&bus, args.timeout);
         if args.json {
-            let mut v = serde_json::to_value(to_json(bus_name.as_str(), &s))?;
+            let reports = driver_reports(&bus, &bus_name, &s);
+            let mut v = serde_json::to_value(to_json(bus_name.as_str(), &s, &reports))?;
             if let Some(o) = v.as_object_mut() {
                 o.insert(
                     "bridges".into(),
@@ -381,12 +446,29 @@ pub fn run(args: StatusArgs) -> anyhow::Result<()> {
                 "{}",
                 render_status(Some(&s), &driver_rows(&live_nodes(&bus)), None)
             );
+            for (device, r) in driver_reports(&bus, &bus_name, &s) {
+                if let Some(p) = problem_json(&r) {
+                    println!(
+                        "! device {device}: its driver's last {} ({} ago, {} in all): {}",
+                        p.level,
+                        crate::stats::fmt_nanos((p.age_ms * 1e6) as u64),
+                        p.count,
+                        p.message
+                    );
+                }
+            }
             print_bridges(&bridge_list);
         }
         if !args.watch {
             return Ok(());
         }
-        std::thread::sleep(Duration::from_secs(1));
+        // Ctrl-C or SIGTERM ends the watch cleanly: the node leaves the bus.
+        if !shutdown
+            .as_ref()
+            .is_some_and(|s| s.sleep(Duration::from_secs(1)))
+        {
+            return Ok(());
+        }
     }
 }
 
