@@ -121,8 +121,7 @@ pub struct BridgeStatus {
 const _: () = assert!(core::mem::size_of::<PeerClock>() == 88);
 const _: () = assert!(core::mem::size_of::<BridgedTarget>() == 72);
 const _: () = assert!(
-    core::mem::size_of::<BridgeStatus>()
-        == 104 + 88 * MAX_BRIDGE_PEERS + 72 * MAX_BRIDGE_TARGETS
+    core::mem::size_of::<BridgeStatus>() == 104 + 88 * MAX_BRIDGE_PEERS + 72 * MAX_BRIDGE_TARGETS
 );
 
 impl BridgeStatus {

@@ -135,7 +135,14 @@ fn a_renderer_on_bus_b_reads_fusion_on_bus_a_with_values_identical_and_stamps_co
     let mut sim = a.sim(&lab, "a");
     let port = free_port();
     let mut bridge_a = tracking(&a, &prefix, port, &[]);
-    let mut bridge_b = render(&b, &prefix, "host-b", free_port(), port, &["--target", "t-a"]);
+    let mut bridge_b = render(
+        &b,
+        &prefix,
+        "host-b",
+        free_port(),
+        port,
+        &["--target", "t-a"],
+    );
     {
         let client_a = a.client();
         let client_b = b.client();
@@ -165,41 +172,45 @@ fn a_renderer_on_bus_b_reads_fusion_on_bus_a_with_values_identical_and_stamps_co
             .iter()
             .find(|p| p.host.as_str() == "host-a")
             .expect("B knows host-a");
-        wait_for(Duration::from_secs(30), "50 poses matched across the bridge", || {
-            drain(&mut origin, &mut seen);
-            if let Some(r) = reader.latest()
-                && let Some((h, p)) = seen.get(&(r.header.fusion_session, r.header.seq))
-            {
-                assert_eq!(r.pose.pos_m, p.pos_m);
-                assert_eq!(r.pose.wxyz, p.wxyz);
-                assert_eq!(r.pose.lin_vel_m_s, p.lin_vel_m_s);
-                assert_eq!(r.pose.ang_vel_rad_s, p.ang_vel_rad_s);
-                assert_eq!(r.pose.state, p.state);
-                assert_eq!(r.pose.quality, p.quality);
-                assert_eq!(r.header.sources, h.sources);
-                // Stale as many periods after it arrived as the fusion
-                // service said after it was made: the hop is added.
-                assert_eq!(
-                    r.pose.stale_after_nanos,
-                    p.stale_after_nanos
-                        + (r.header.t_bridge_in_nanos - r.header.t_fusion_out_nanos)
-                );
-                // Converted back from a clock 250 ms ahead: within the
-                // estimate's uncertainty of the original stamps.
-                for (got, want) in [
-                    (r.header.t_sample_nanos, h.t_sample_nanos),
-                    (r.header.t_publish_nanos, h.t_publish_nanos),
-                    (r.header.t_fusion_out_nanos, h.t_fusion_out_nanos),
-                ] {
-                    worst_stamp_err = worst_stamp_err.max(got.abs_diff(want));
+        wait_for(
+            Duration::from_secs(30),
+            "50 poses matched across the bridge",
+            || {
+                drain(&mut origin, &mut seen);
+                if let Some(r) = reader.latest()
+                    && let Some((h, p)) = seen.get(&(r.header.fusion_session, r.header.seq))
+                {
+                    assert_eq!(r.pose.pos_m, p.pos_m);
+                    assert_eq!(r.pose.wxyz, p.wxyz);
+                    assert_eq!(r.pose.lin_vel_m_s, p.lin_vel_m_s);
+                    assert_eq!(r.pose.ang_vel_rad_s, p.ang_vel_rad_s);
+                    assert_eq!(r.pose.state, p.state);
+                    assert_eq!(r.pose.quality, p.quality);
+                    assert_eq!(r.header.sources, h.sources);
+                    // Stale as many periods after it arrived as the fusion
+                    // service said after it was made: the hop is added.
+                    assert_eq!(
+                        r.pose.stale_after_nanos,
+                        p.stale_after_nanos
+                            + (r.header.t_bridge_in_nanos - r.header.t_fusion_out_nanos)
+                    );
+                    // Converted back from a clock 250 ms ahead: within the
+                    // estimate's uncertainty of the original stamps.
+                    for (got, want) in [
+                        (r.header.t_sample_nanos, h.t_sample_nanos),
+                        (r.header.t_publish_nanos, h.t_publish_nanos),
+                        (r.header.t_fusion_out_nanos, h.t_fusion_out_nanos),
+                    ] {
+                        worst_stamp_err = worst_stamp_err.max(got.abs_diff(want));
+                    }
+                    assert!(r.header.is_bridged() && !h.is_bridged());
+                    assert_eq!(r.header.clock, ClockDomain::of_host("host-a").0);
+                    matched += 1;
                 }
-                assert!(r.header.is_bridged() && !h.is_bridged());
-                assert_eq!(r.header.clock, ClockDomain::of_host("host-a").0);
-                matched += 1;
-            }
-            std::thread::sleep(Duration::from_millis(3));
-            (matched >= 50).then_some(())
-        });
+                std::thread::sleep(Duration::from_millis(3));
+                (matched >= 50).then_some(())
+            },
+        );
         // The offset estimate: NTP's bound says the true offset lies within
         // offset ± half the least round trip (no drift on one machine); a
         // few µs for the wire's whole-nanosecond rounding.
@@ -229,7 +240,10 @@ fn a_renderer_on_bus_b_reads_fusion_on_bus_a_with_values_identical_and_stamps_co
         // Converted stamps are the originals within the bound of every
         // estimate the bridge used (the window's worst uncertainty is far
         // below a millisecond on loopback; 2 ms is that bound with room).
-        assert!(worst_stamp_err < 2_000_000, "stamp error {worst_stamp_err} ns");
+        assert!(
+            worst_stamp_err < 2_000_000,
+            "stamp error {worst_stamp_err} ns"
+        );
         // The renderer reads the slot in place, as from a local fusion.
         reader.latest();
         assert!(reader.reads_in_place());
@@ -311,14 +325,25 @@ fn bridges_and_fusion_die_and_come_back_while_b_reads_without_reopening() {
         assert_ne!(fresh.header.fusion_session, first.header.fusion_session);
 
         // 4. A second bridge importing the same target on B is refused.
-        let mut second = render(&b, &prefix, "host-c", free_port(), port, &["--target", "t-a"]);
-        let refused = wait_for(Duration::from_secs(30), "the second bridge refusing", || {
-            bridge_status(&client_b, "host-c").filter(|s| {
-                s.targets()
-                    .iter()
-                    .any(|t| t.target.as_str() == "t-a" && t.state == BRIDGED_REFUSED)
-            })
-        });
+        let mut second = render(
+            &b,
+            &prefix,
+            "host-c",
+            free_port(),
+            port,
+            &["--target", "t-a"],
+        );
+        let refused = wait_for(
+            Duration::from_secs(30),
+            "the second bridge refusing",
+            || {
+                bridge_status(&client_b, "host-c").filter(|s| {
+                    s.targets()
+                        .iter()
+                        .any(|t| t.target.as_str() == "t-a" && t.state == BRIDGED_REFUSED)
+                })
+            },
+        );
         assert_eq!(refused.targets()[0].poses, 0);
         // The reader keeps getting fresh poses of one writer, in order.
         let mut last = key(&fresh);
@@ -327,8 +352,20 @@ fn bridges_and_fusion_die_and_come_back_while_b_reads_without_reopening() {
             assert!(key(&r) > last);
             last = key(&r);
         }
-        assert_running(&mut [&mut fusion2, &mut sim, &mut bridge_a, &mut bridge_b, &mut second]);
-        for p in [&mut second, &mut bridge_b, &mut bridge_a, &mut sim, &mut fusion2] {
+        assert_running(&mut [
+            &mut fusion2,
+            &mut sim,
+            &mut bridge_a,
+            &mut bridge_b,
+            &mut second,
+        ]);
+        for p in [
+            &mut second,
+            &mut bridge_b,
+            &mut bridge_a,
+            &mut sim,
+            &mut fusion2,
+        ] {
             p.terminate(Duration::from_secs(10));
         }
     }
@@ -364,8 +401,16 @@ fn a_driver_on_bus_b_feeds_the_fusion_service_on_bus_a() {
         &prefix,
         "host-b",
         &[
-            "--role", "render", "--listen", &own, "--connect", &conn, "--device", "r",
-            "--test-clock-offset-ms", &off,
+            "--role",
+            "render",
+            "--listen",
+            &own,
+            "--connect",
+            &conn,
+            "--device",
+            "r",
+            "--test-clock-offset-ms",
+            &off,
         ],
     );
     {
@@ -380,11 +425,18 @@ fn a_driver_on_bus_b_feeds_the_fusion_service_on_bus_a() {
         // The session of the driver on B is kept.
         let mut status_b = client_b.status().unwrap();
         let sb = wait_for(Duration::from_secs(20), "B's status with device r", || {
-            status_b
-                .latest(Duration::from_secs(1))
-                .filter(|s| s.devices().iter().any(|d| d.device.as_str() == "r" && d.session != 0))
+            status_b.latest(Duration::from_secs(1)).filter(|s| {
+                s.devices()
+                    .iter()
+                    .any(|d| d.device.as_str() == "r" && d.session != 0)
+            })
         });
-        let session_b = sb.devices().iter().find(|d| d.device.as_str() == "r").unwrap().session;
+        let session_b = sb
+            .devices()
+            .iter()
+            .find(|d| d.device.as_str() == "r")
+            .unwrap()
+            .session;
         assert_eq!(fresh.header.sources[0].session, session_b);
         assert_eq!(fresh.header.sources[0].device.as_str(), "r");
         // Stamps converted into A's clock: the sample is from the last
@@ -394,14 +446,35 @@ fn a_driver_on_bus_b_feeds_the_fusion_service_on_bus_a() {
         assert!(now - fresh.header.t_sample_nanos < 1_000_000_000);
         let mut status_a = client_a.status().unwrap();
         let sa = status_a.latest(Duration::from_secs(5)).unwrap();
-        let d = sa.devices().iter().find(|d| d.device.as_str() == "r").unwrap();
+        let d = sa
+            .devices()
+            .iter()
+            .find(|d| d.device.as_str() == "r")
+            .unwrap();
         assert!(d.received > 0);
-        assert_eq!(d.rejected, 0, "A's fusion refused bridged samples: {:?}", d.last_reject());
+        assert_eq!(
+            d.rejected,
+            0,
+            "A's fusion refused bridged samples: {:?}",
+            d.last_reject()
+        );
         let st = bridge_status(&client_a, "host-a").unwrap();
         assert!(st.raw_in > 0);
-        assert_running(&mut [&mut fusion_a, &mut fusion_b, &mut sim_b, &mut bridge_a, &mut bridge_b]);
+        assert_running(&mut [
+            &mut fusion_a,
+            &mut fusion_b,
+            &mut sim_b,
+            &mut bridge_a,
+            &mut bridge_b,
+        ]);
     }
-    for p in [&mut bridge_b, &mut bridge_a, &mut sim_b, &mut fusion_b, &mut fusion_a] {
+    for p in [
+        &mut bridge_b,
+        &mut bridge_a,
+        &mut sim_b,
+        &mut fusion_b,
+        &mut fusion_a,
+    ] {
         p.terminate(Duration::from_secs(10));
     }
     a.assert_clean();

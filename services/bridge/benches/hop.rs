@@ -256,12 +256,28 @@ fn main() {
     };
     let bridges = Bridges {
         a: spawn(&[
-            "--bus", &bus_a, "--host", "bench-a", "--role", "tracking", "--listen", &ep,
-            "--key-prefix", &prefix,
+            "--bus",
+            &bus_a,
+            "--host",
+            "bench-a",
+            "--role",
+            "tracking",
+            "--listen",
+            &ep,
+            "--key-prefix",
+            &prefix,
         ]),
         b: spawn(&[
-            "--bus", &bus_b, "--host", "bench-b", "--role", "render", "--connect", &ep,
-            "--key-prefix", &prefix,
+            "--bus",
+            &bus_b,
+            "--host",
+            "bench-b",
+            "--role",
+            "render",
+            "--connect",
+            &ep,
+            "--key-prefix",
+            &prefix,
         ]),
     };
     let (pa, pb) = (bridges.a.id(), bridges.b.id());
@@ -271,10 +287,24 @@ fn main() {
     let (got_b, got_a) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
     let hist_b = Arc::new(Mutex::new(Histogram::<u64>::new(3).unwrap()));
     let hist_a = Arc::new(Mutex::new(Histogram::<u64>::new(3).unwrap()));
-    let rb = reader(bus_b.clone(), sent.clone(), stop.clone(), got_b.clone(), hist_b.clone());
-    let ra = reader(bus_a.clone(), sent.clone(), stop.clone(), got_a.clone(), hist_a.clone());
+    let rb = reader(
+        bus_b.clone(),
+        sent.clone(),
+        stop.clone(),
+        got_b.clone(),
+        hist_b.clone(),
+    );
+    let ra = reader(
+        bus_a.clone(),
+        sent.clone(),
+        stop.clone(),
+        got_a.clone(),
+        hist_a.clone(),
+    );
 
-    let targets: Vec<Name> = (0..64).map(|i| Name::new(&format!("t{i}")).unwrap()).collect();
+    let targets: Vec<Name> = (0..64)
+        .map(|i| Name::new(&format!("t{i}")).unwrap())
+        .collect();
     let mut seq = 0u64;
     let mut run = |n_targets: usize, secs: u64, measure: bool| -> (u64, f64, f64, f64) {
         let start = now_nanos();
@@ -310,8 +340,14 @@ fn main() {
     std::thread::sleep(Duration::from_secs(2));
     run(1, 3, false);
     let (n1, cpu_a1, cpu_b1, _) = run(1, SECONDS, true);
-    let (lat_b, lat_a) = (hist_b.lock().unwrap().clone(), hist_a.lock().unwrap().clone());
-    let (g1b, g1a) = (got_b.swap(0, Ordering::Relaxed), got_a.swap(0, Ordering::Relaxed));
+    let (lat_b, lat_a) = (
+        hist_b.lock().unwrap().clone(),
+        hist_a.lock().unwrap().clone(),
+    );
+    let (g1b, g1a) = (
+        got_b.swap(0, Ordering::Relaxed),
+        got_a.swap(0, Ordering::Relaxed),
+    );
     sent.lock().unwrap().clear();
     hist_b.lock().unwrap().reset();
     hist_a.lock().unwrap().reset();

@@ -165,7 +165,9 @@ mod tests {
         assert_eq!(e.uncertainty_nanos, 20_000);
         assert_eq!(e.rtt_nanos, 710_000);
         // Two seconds later only the last is young enough.
-        let e = f.estimate(3_000_000 + 710_000 + 1_000 + 1_000_000_000).unwrap();
+        let e = f
+            .estimate(3_000_000 + 710_000 + 1_000 + 1_000_000_000)
+            .unwrap();
         assert_eq!(e.uncertainty_nanos, 355_000);
         assert_eq!(f.estimate(10_000_000_000), None);
     }

@@ -227,10 +227,7 @@ impl Ctx {
     /// A peer stamp, `offset` = peer − this host as the network sees it,
     /// in this bus's clock.
     fn in_stamp(&self, r: u64, offset: i64) -> u64 {
-        to_local(
-            r,
-            offset.saturating_add(self.cfg.test_clock_offset_nanos),
-        )
+        to_local(r, offset.saturating_add(self.cfg.test_clock_offset_nanos))
     }
 
     fn header(&self, kind: Kind) -> Header {
@@ -287,8 +284,8 @@ pub fn run(cfg: BridgeConfig, shutdown: &Shutdown) -> Result<(), BridgeError> {
         &cfg.listen,
         &cfg.connect,
     )?)
-        .wait()
-        .map_err(zerr)?;
+    .wait()
+    .map_err(zerr)?;
     let domain = ClockDomain::of_host(cfg.host.as_str()).0;
     let ctx = Arc::new(Ctx {
         domain,
@@ -315,10 +312,11 @@ pub fn run(cfg: BridgeConfig, shutdown: &Shutdown) -> Result<(), BridgeError> {
     }
 
     let _responder = clock_responder(&ctx, &session)?;
-    let mut workers: Vec<(&'static str, std::thread::JoinHandle<Result<(), BridgeError>>)> =
-        Vec::new();
-    let spawn = |name: &'static str,
-                 f: fn(Arc<Ctx>, zenoh::Session) -> Result<(), BridgeError>| {
+    let mut workers: Vec<(
+        &'static str,
+        std::thread::JoinHandle<Result<(), BridgeError>>,
+    )> = Vec::new();
+    let spawn = |name: &'static str, f: fn(Arc<Ctx>, zenoh::Session) -> Result<(), BridgeError>| {
         let (c, s) = (ctx.clone(), session.clone());
         std::thread::Builder::new()
             .name(format!("bridge-{name}"))
@@ -640,6 +638,23 @@ fn poses_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> 
             }
         };
         let mut r = first;
+        let key = ctx.key(&format!("pose/{}", ctx.cfg.host));
+        wire::start_poses(&mut buf, &ctx.header(Kind::Pose));
+        let flush = |buf: &mut Vec<u8>, out: &mut Publishers| {
+            let n = wire::batch_len(buf) as u64;
+            if n == 0 {
+                return;
+            }
+            wire::finish_poses(buf, ctx.wire_now());
+            let ok = out.put(key.clone(), buf);
+            let mut s = ctx.state();
+            if ok {
+                s.sent += n;
+            } else {
+                s.publish_errors += n;
+            }
+            wire::start_poses(buf, &ctx.header(Kind::Pose));
+        };
         while let Some(p) = r {
             let t = p.pose.target;
             if ctx.wants_target(&t) {
@@ -654,33 +669,29 @@ fn poses_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> 
                     *s = ctx.out_stamp(*s);
                 }
                 h.t_bridge_out_nanos = ctx.wire_now();
-                let wh = ctx.header(Kind::Pose);
                 // SAFETY: references to local copies are readable.
-                unsafe { wire::encode_pose(&mut buf, &wh, &h, &p.pose) };
-                let ok = out.put(ctx.key(&format!("pose/{t}")), &buf);
-                let mut s = ctx.state();
-                if ok {
-                    s.sent += 1;
-                } else {
-                    s.publish_errors += 1;
-                }
-                if let Some(e) = s.target(t) {
+                unsafe { wire::push_pose(&mut buf, &h, &p.pose) };
+                if let Some(e) = ctx.state().target(t) {
                     e.state = BRIDGED_EXPORTING;
                     e.poses += 1;
                     e.t_last_nanos = now_nanos();
                 }
+                if wire::batch_len(&buf) >= wire::MAX_BATCH {
+                    flush(&mut buf, &mut out);
+                }
             }
             r = st.try_next();
         }
+        flush(&mut buf, &mut out);
     }
     Ok(())
 }
 
 /// Checks a pose that arrived from a peer (before its stamps are
 /// converted): `Err` with why it is refused.
-pub fn check_pose(key_target: &str, h: &PoseHeader, p: &Pose) -> Result<(), &'static str> {
-    if p.target.as_str().is_empty() || p.target.as_str() != key_target {
-        return Err("target name invalid or not the key's");
+pub fn check_pose(h: &PoseHeader, p: &Pose) -> Result<(), &'static str> {
+    if p.target.as_str().is_empty() {
+        return Err("target name invalid");
     }
     let finite = p
         .pos_m
@@ -989,7 +1000,6 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
         let t_in = now_nanos();
         let bytes = sample.payload().to_bytes();
         let key = sample.key_expr().as_str();
-        let key_target = key.strip_prefix(prefix.as_str()).unwrap_or("");
         let (h, body) = match wire::decode(&bytes) {
             Ok((h, body)) if h.kind == Kind::Pose => (h, body),
             Ok(_) | Err(_) => {
@@ -998,21 +1008,51 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
                 continue;
             }
         };
-        if h.domain == ctx.domain {
+        if h.domain == ctx.domain || key.strip_prefix(prefix.as_str()).is_none() {
             ctx.state().refused += 1;
             continue;
         }
-        let (mut ph, pose) = wire::pose_body(body);
+        for (ph, pose) in wire::poses_body(body) {
+            import_one(
+                &ctx,
+                &node,
+                &mut targets,
+                &mut refused,
+                &mut stream,
+                &h,
+                t_in,
+                ph,
+                pose,
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// One pose of a poses message into the local bus.
+#[allow(clippy::too_many_arguments)]
+fn import_one(
+    ctx: &Ctx,
+    node: &Node<ipc::Service>,
+    targets: &mut Vec<TargetOut>,
+    refused: &mut Vec<Name>,
+    stream: &mut Option<StreamOut>,
+    h: &Header,
+    t_in: u64,
+    mut ph: PoseHeader,
+    pose: Pose,
+) -> Result<(), BridgeError> {
+    {
         if let Err(why) =
-            check_pose(key_target, &ph, &pose).and_then(|()| check_pose_stamps(&ph, &pose, h.t_send_nanos))
+            check_pose(&ph, &pose).and_then(|()| check_pose_stamps(&ph, &pose, h.t_send_nanos))
         {
             ctx.state().refused += 1;
-            tracing::debug!(key, why, "pose refused");
-            continue;
+            tracing::debug!(why, "pose refused");
+            return Ok(());
         }
         let target = pose.target;
         if !ctx.wants_target(&target) || refused.contains(&target) {
-            continue;
+            return Ok(());
         }
         let offset = {
             let mut st = ctx.state();
@@ -1021,20 +1061,20 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
         };
         let Some(offset) = offset else {
             ctx.state().unsynced += 1;
-            continue;
+            return Ok(());
         };
         let t_send_local = ctx.in_stamp(h.t_send_nanos, offset);
         if t_send_local > t_in.saturating_add(MAX_AHEAD_NANOS)
             || t_in.saturating_sub(t_send_local) > MAX_DELIVERY_NANOS
         {
             ctx.state().refused += 1;
-            continue;
+            return Ok(());
         }
         if !targets.iter().any(|t| t.name == target) {
-            claim(&ctx, &node, &mut targets, &mut refused, target)?;
+            claim(ctx, node, targets, refused, target)?;
         }
         let Some(out) = targets.iter_mut().find(|t| t.name == target) else {
-            continue;
+            return Ok(());
         };
         // One origin per target: a second host exporting the same target
         // is dropped while the first is live, never interleaved.
@@ -1047,7 +1087,7 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
                 if let Some(e) = st.target(target) {
                     e.other_origin += 1;
                 }
-                continue;
+                return Ok(());
             }
             _ => out.origin = Some((h.domain, t_in)),
         }
@@ -1247,7 +1287,9 @@ fn raw_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
             tracing::debug!(device = %rh.device, why = why.as_str(), "{text}");
             continue;
         }
-        let Some((p, n)) = port.as_ref() else { continue };
+        let Some((p, n)) = port.as_ref() else {
+            continue;
+        };
         let ok = match p.loan_uninit() {
             Ok(mut s) => {
                 *s.user_header_mut() = rh;

@@ -11,7 +11,7 @@
 //!
 //! | kind | body |
 //! |---|---|
-//! | pose | [`PoseHeader`] + [`Pose`] |
+//! | poses | `count: u32`, reserved `u32`, then `count` × ([`PoseHeader`] + [`Pose`]), 1 ≤ count ≤ [`MAX_BATCH`] |
 //! | raw | [`RawHeader`] + [`RawSample`] |
 //! | status | [`BusStatus`] |
 //! | clock request | `t1` |
@@ -25,12 +25,17 @@ pub const MAGIC: u32 = u32::from_le_bytes(*b"TBZ1");
 pub const VERSION: u16 = 1;
 /// Bytes of the common header.
 pub const HEADER_BYTES: usize = 32;
+/// Most poses one message carries (everything one wake-up of the exporting
+/// bridge found, so 64 targets at 1 kHz cost one message per millisecond).
+pub const MAX_BATCH: usize = 64;
+/// Bytes of one pose record in a poses message.
+pub const POSE_RECORD_BYTES: usize = size_of::<PoseHeader>() + size_of::<Pose>();
 
 /// What a message carries.
 #[repr(u16)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
-    /// A pose and its stamps.
+    /// Poses and their stamps (a batch).
     Pose = 1,
     /// A raw sample of a remote driver.
     Raw = 2,
@@ -57,7 +62,7 @@ impl Kind {
     /// Bytes of the body of this kind.
     pub fn body_bytes(self) -> usize {
         match self {
-            Self::Pose => size_of::<PoseHeader>() + size_of::<Pose>(),
+            Self::Pose => 8 + POSE_RECORD_BYTES,
             Self::Raw => size_of::<RawHeader>() + size_of::<RawSample>(),
             Self::Status => size_of::<BusStatus>(),
             Self::ClockRequest => 8,
@@ -138,7 +143,19 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, &[u8]), Malformed> {
     }
     let raw_kind = u16_at(bytes, 6);
     let kind = Kind::from_u16(raw_kind).ok_or(Malformed::Kind(raw_kind))?;
-    let want = HEADER_BYTES + kind.body_bytes();
+    let want = if kind == Kind::Pose && bytes.len() >= HEADER_BYTES + 8 {
+        let count = u32_at(bytes, HEADER_BYTES) as usize;
+        if count == 0 || count > MAX_BATCH {
+            return Err(Malformed::Size {
+                kind,
+                got: bytes.len(),
+                want: HEADER_BYTES + kind.body_bytes(),
+            });
+        }
+        HEADER_BYTES + 8 + count * POSE_RECORD_BYTES
+    } else {
+        HEADER_BYTES + kind.body_bytes()
+    };
     if bytes.len() != want {
         return Err(Malformed::Size {
             kind,
@@ -219,7 +236,39 @@ pub fn get_pod<T: Pod>(bytes: &[u8]) -> T {
     unsafe { core::ptr::read_unaligned(bytes.as_ptr().cast::<T>()) }
 }
 
-/// Encodes a pose message into `out`.
+/// Starts a poses message in `out` (then [`push_pose`], then
+/// [`finish_poses`]).
+pub fn start_poses(out: &mut Vec<u8>, h: &Header) {
+    put_header(out, h);
+    out.extend_from_slice(&[0u8; 8]);
+}
+
+/// Appends one pose to the message begun by [`start_poses`].
+///
+/// # Safety
+/// `header` and `pose` point to readable records.
+pub unsafe fn push_pose(out: &mut Vec<u8>, header: *const PoseHeader, pose: *const Pose) {
+    // SAFETY: the caller's guarantee.
+    unsafe {
+        put_pod(out, header);
+        put_pod(out, pose);
+    }
+}
+
+/// Poses in the message begun by [`start_poses`].
+pub fn batch_len(out: &[u8]) -> usize {
+    out.len().saturating_sub(HEADER_BYTES + 8) / POSE_RECORD_BYTES
+}
+
+/// Writes the count of the message begun by [`start_poses`] and stamps its
+/// send time.
+pub fn finish_poses(out: &mut [u8], t_send_nanos: u64) {
+    let n = batch_len(out) as u32;
+    out[HEADER_BYTES..HEADER_BYTES + 4].copy_from_slice(&n.to_le_bytes());
+    out[24..32].copy_from_slice(&t_send_nanos.to_le_bytes());
+}
+
+/// Encodes a message of one pose into `out`.
 ///
 /// # Safety
 /// `header` and `pose` point to readable records (they may be in shared
@@ -230,12 +279,10 @@ pub unsafe fn encode_pose(
     header: *const PoseHeader,
     pose: *const Pose,
 ) {
-    put_header(out, h);
+    start_poses(out, h);
     // SAFETY: the caller's guarantee.
-    unsafe {
-        put_pod(out, header);
-        put_pod(out, pose);
-    }
+    unsafe { push_pose(out, header, pose) };
+    finish_poses(out, h.t_send_nanos);
 }
 
 /// Encodes a raw-sample message into `out`.
@@ -278,10 +325,12 @@ pub fn encode_clock_reply(out: &mut Vec<u8>, h: &Header, t: [u64; 3], host: &Nam
     out.extend_from_slice(host.raw_bytes());
 }
 
-/// The pose in a pose message body.
-pub fn pose_body(body: &[u8]) -> (PoseHeader, Pose) {
-    let n = size_of::<PoseHeader>();
-    (get_pod(body), get_pod(&body[n..]))
+/// The poses of a poses message body (as [`decode`] checked it).
+pub fn poses_body(body: &[u8]) -> impl Iterator<Item = (PoseHeader, Pose)> + '_ {
+    body.get(8..)
+        .unwrap_or(&[])
+        .chunks_exact(POSE_RECORD_BYTES)
+        .map(|r| (get_pod(r), get_pod(&r[size_of::<PoseHeader>()..])))
 }
 
 /// The sample in a raw message body.
@@ -333,7 +382,38 @@ mod tests {
         unsafe { encode_pose(&mut out, &header(Kind::Pose), &ph, &pose) };
         let (h, body) = decode(&out).unwrap();
         assert_eq!(h, header(Kind::Pose));
-        assert_eq!(pose_body(body), (ph, pose));
+        assert_eq!(poses_body(body).collect::<Vec<_>>(), vec![(ph, pose)]);
+    }
+
+    #[test]
+    fn a_batch_round_trips_and_a_bad_count_is_malformed() {
+        let mut out = Vec::new();
+        start_poses(&mut out, &header(Kind::Pose));
+        let poses: Vec<(PoseHeader, Pose)> = (0..3)
+            .map(|i| {
+                let mut p = Pose::empty(Name::new(&format!("t{i}")).unwrap());
+                p.pos_m = [i as f64; 3];
+                (
+                    PoseHeader {
+                        seq: i,
+                        ..PoseHeader::default()
+                    },
+                    p,
+                )
+            })
+            .collect();
+        for (h, p) in &poses {
+            unsafe { push_pose(&mut out, h, p) };
+        }
+        finish_poses(&mut out, 99);
+        let (h, body) = decode(&out).unwrap();
+        assert_eq!(h.t_send_nanos, 99);
+        assert_eq!(poses_body(body).collect::<Vec<_>>(), poses);
+        let mut bad = out.clone();
+        bad[HEADER_BYTES..HEADER_BYTES + 4].copy_from_slice(&4u32.to_le_bytes());
+        assert!(matches!(decode(&bad), Err(Malformed::Size { .. })));
+        bad[HEADER_BYTES..HEADER_BYTES + 4].copy_from_slice(&0u32.to_le_bytes());
+        assert!(matches!(decode(&bad), Err(Malformed::Size { .. })));
     }
 
     #[test]

@@ -87,7 +87,11 @@ fn host_name() -> String {
     // SAFETY: the buffer is writable for its length.
     let rc = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) };
     let len = buf.iter().position(|b| *b == 0).unwrap_or(buf.len());
-    let raw = if rc == 0 { &buf[..len] } else { b"host" as &[u8] };
+    let raw = if rc == 0 {
+        &buf[..len]
+    } else {
+        b"host" as &[u8]
+    };
     let s: String = raw
         .iter()
         .take(Name::MAX_LEN)
@@ -195,13 +199,19 @@ fn run(args: Args) -> anyhow::Result<()> {
             cfg.listen,
             cfg.connect,
             cfg.key_prefix,
-            cfg.targets
-                .as_ref()
-                .map_or("all".into(), |t| t.iter().map(Name::to_string).collect::<Vec<_>>().join(",")),
+            cfg.targets.as_ref().map_or("all".into(), |t| t
+                .iter()
+                .map(Name::to_string)
+                .collect::<Vec<_>>()
+                .join(",")),
             if cfg.devices.is_empty() {
                 "none".into()
             } else {
-                cfg.devices.iter().map(Name::to_string).collect::<Vec<_>>().join(",")
+                cfg.devices
+                    .iter()
+                    .map(Name::to_string)
+                    .collect::<Vec<_>>()
+                    .join(",")
             }
         );
         return Ok(());

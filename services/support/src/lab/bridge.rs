@@ -160,7 +160,9 @@ impl BridgeSection {
         }
         for n in self.targets.iter().flatten().chain(&self.devices) {
             if trackbus_schema::Name::new(n).is_err() {
-                out.push(format!("[bridge] {n:?} is not a valid target or device name"));
+                out.push(format!(
+                    "[bridge] {n:?} is not a valid target or device name"
+                ));
             }
         }
         if !(self.clock_hz.is_finite() && self.clock_hz >= 0.1 && self.clock_hz <= 100.0) {
