@@ -14,8 +14,8 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use trackbus_schema::{
     Blob, Blobs, BusStatus, DeviceStatus, FrameReport, Lighthouse, LighthouseHit, MAX_BLOBS,
     MAX_DEVICES, MAX_LIGHTHOUSE_HITS, MAX_POSE_SOURCES, MAX_TARGETS, Marg, Measurement, Name,
-    Orientation, Pose, Pose6, PoseHeader, PoseState, Position3, RawHeader, RawSample,
-    RejectReason, SourceRef, TargetStatus,
+    Orientation, Pose, Pose6, PoseHeader, PoseState, Position3, RawHeader, RawSample, RejectReason,
+    SourceRef, TargetStatus,
 };
 
 /// Schema name of raw-sample channels (`/raw/<device>`, `/truth/<device>`).
@@ -390,9 +390,7 @@ impl RawJson {
                 })
             }
             Measurement::Orientation(o) => {
-                out.orientation = Some(OrientationJson {
-                    wxyz: nums(o.wxyz),
-                })
+                out.orientation = Some(OrientationJson { wxyz: nums(o.wxyz) })
             }
             Measurement::Marg(g) => {
                 out.marg = Some(MargJson {
@@ -894,6 +892,7 @@ impl StatusJson {
                 poses: t.poses,
                 rate_hz: t.rate_hz.0,
                 flags: t.flags,
+                ..TargetStatus::default()
             };
         }
         Ok(s)
@@ -1066,7 +1065,10 @@ mod tests {
     fn non_finite_numbers_are_strings_and_read_back() {
         let j = RawJson::encode(&header(), &samples()[0]).unwrap();
         let text = serde_json::to_string(&j).unwrap();
-        assert!(text.contains("\"Infinity\"") && text.contains("\"NaN\""), "{text}");
+        assert!(
+            text.contains("\"Infinity\"") && text.contains("\"NaN\""),
+            "{text}"
+        );
         let back: RawJson = parse(RAW_SCHEMA, text.as_bytes()).unwrap();
         let (_, s) = back.decode().unwrap();
         let Ok(Measurement::Pose(p)) = s.measurement() else {
@@ -1191,11 +1193,14 @@ mod tests {
             ),
             (
                 FRAME_SCHEMA_TEXT,
-                serde_json::to_value(FrameJson::encode(&FrameReport {
-                    renderer: Name::new("r").unwrap(),
-                    target: Name::new("t").unwrap(),
-                    ..FrameReport::default()
-                }).unwrap())
+                serde_json::to_value(
+                    FrameJson::encode(&FrameReport {
+                        renderer: Name::new("r").unwrap(),
+                        target: Name::new("t").unwrap(),
+                        ..FrameReport::default()
+                    })
+                    .unwrap(),
+                )
                 .unwrap(),
             ),
         ] {

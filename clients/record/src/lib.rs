@@ -163,8 +163,7 @@ impl Clock {
 
     /// The monotonic stamp of a Unix time.
     pub fn monotonic(&self, unix_nanos: u64) -> u64 {
-        (i128::from(unix_nanos) - self.unix_minus_monotonic_nanos).clamp(0, u64::MAX as i128)
-            as u64
+        (i128::from(unix_nanos) - self.unix_minus_monotonic_nanos).clamp(0, u64::MAX as i128) as u64
     }
 }
 

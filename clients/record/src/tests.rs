@@ -1,6 +1,8 @@
 use std::collections::BTreeMap;
 
-use trackbus_schema::{BusStatus, Measurement, Name, Pose, PoseHeader, Pose6, RawHeader, RawSample};
+use trackbus_schema::{
+    BusStatus, Measurement, Name, Pose, Pose6, PoseHeader, RawHeader, RawSample,
+};
 
 use super::*;
 

@@ -66,6 +66,9 @@ pub struct RecordArgs {
     /// Print the summary as JSON on stdout
     #[arg(long)]
     json: bool,
+    /// No progress and no messages on stderr (errors still)
+    #[arg(long, short)]
+    quiet: bool,
 }
 
 type RawSub = Subscriber<ipc::Service, RawSample, RawHeader>;
@@ -234,7 +237,11 @@ fn open_truth(bus: &Bus, device: &str) -> Option<RawSub> {
         .open()
         .ok()?;
     let depth = service.static_config().subscriber_max_buffer_size();
-    service.subscriber_builder().buffer_size(depth).create().ok()
+    service
+        .subscriber_builder()
+        .buffer_size(depth)
+        .create()
+        .ok()
 }
 
 struct Progress {
@@ -303,7 +310,7 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
             args.output.display()
         );
     }
-    let quiet = args.json;
+    let quiet = args.quiet;
     let pre_bus = args.bus.resolve(None).context("invalid bus name")?;
     let lab = resolve_lab(&args, pre_bus.as_str())?;
     let bus_name = args.bus.resolve(lab.as_ref()).context("invalid bus name")?;
@@ -313,12 +320,23 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
     let Some(raw) = open_raw(&bus, &shutdown, args.wait, quiet)? else {
         return Ok(());
     };
-    let mut poses = bus
-        .polled_pose_stream()
-        .with_context(|| format!("cannot read the pose stream of bus {bus_name}"))?;
-    let mut status = bus
-        .status()
-        .with_context(|| format!("cannot read the status of bus {bus_name}"))?;
+    // The fusion service creates the raw service first and the status
+    // last: give it a moment to create the rest.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let (mut poses, mut status) = loop {
+        match (bus.polled_pose_stream(), bus.status()) {
+            (Ok(p), Ok(s)) => break (p, s),
+            (p, s) if Instant::now() >= deadline => {
+                p.with_context(|| format!("cannot read the pose stream of bus {bus_name}"))?;
+                s.with_context(|| format!("cannot read the status of bus {bus_name}"))?;
+            }
+            _ => {
+                if !shutdown.sleep(Duration::from_millis(20)) {
+                    return Ok(());
+                }
+            }
+        }
+    };
 
     let lab_path = lab
         .as_ref()
@@ -564,7 +582,10 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
 
     let counts = w.counts();
     let mut summary_meta = BTreeMap::new();
-    summary_meta.insert("seconds".to_owned(), format!("{:.3}", began.elapsed().as_secs_f64()));
+    summary_meta.insert(
+        "seconds".to_owned(),
+        format!("{:.3}", began.elapsed().as_secs_f64()),
+    );
     summary_meta.insert("messages".to_owned(), total.to_string());
     for (k, v) in serde_json::to_value(&losses)?
         .as_object()
@@ -626,7 +647,12 @@ fn print_summary(s: &Summary, json: bool) -> anyhow::Result<()> {
         s.file,
         fmt_bytes(s.file_bytes)
     );
-    trackbus_support::outln!("  {:<32} {:>10} {:>12}", "channel", "messages", "JSON bytes");
+    trackbus_support::outln!(
+        "  {:<32} {:>10} {:>12}",
+        "channel",
+        "messages",
+        "JSON bytes"
+    );
     for c in &s.channels {
         trackbus_support::outln!("  {:<32} {:>10} {:>12}", c.topic, c.messages, c.json_bytes);
     }

@@ -101,7 +101,10 @@ fn scan(path: &std::path::Path) -> anyhow::Result<Scan> {
                 Body::Raw(h, _) => {
                     s.devices.entry(h.device).or_insert(false);
                     s.raw += 1;
-                    s.first_publish.get_or_insert(h.t_publish_nanos);
+                    // The earliest, not the first in the file: samples of
+                    // several devices arrive slightly out of order.
+                    let first = s.first_publish.get_or_insert(h.t_publish_nanos);
+                    *first = (*first).min(h.t_publish_nanos);
                     s.last_publish = s.last_publish.max(h.t_publish_nanos);
                 }
                 Body::Truth(h, _) => {
@@ -194,7 +197,10 @@ fn open_device(
                     return Ok(None);
                 }
             }
-            Err(e) => anyhow::bail!("cannot open the event service {name}: {}", explain::event_open(e)),
+            Err(e) => anyhow::bail!(
+                "cannot open the event service {name}: {}",
+                explain::event_open(e)
+            ),
         }
     };
     let raw = service.publisher_builder().create().map_err(|e| {
@@ -601,7 +607,12 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     for (name, dev) in &devices {
         let lost = last_status
             .as_ref()
-            .and_then(|s| s.devices().iter().find(|d| d.device == *name).map(|d| d.dropped))
+            .and_then(|s| {
+                s.devices()
+                    .iter()
+                    .find(|d| d.device == *name)
+                    .map(|d| d.dropped)
+            })
             .map(|d| d.saturating_sub(dropped_before.get(name).copied().unwrap_or(0)))
             .unwrap_or(0);
         summary.devices.push(DeviceSummary {
