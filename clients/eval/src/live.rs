@@ -155,7 +155,9 @@ pub fn collect(
         let mut r = first;
         while let Some(p) = r {
             let name = p.pose.target.as_str();
-            if !name.is_empty() && wanted(name) {
+            // The stream holds about a second of poses from before the
+            // window opened: they are not part of it.
+            if p.header.t_fusion_out_nanos >= t_start && !name.is_empty() && wanted(name) {
                 let series = capture
                     .poses
                     .entry(name.to_owned())
@@ -195,6 +197,9 @@ pub fn collect(
             let Some(sub) = sub else { continue };
             while let Ok(Some(s)) = sub.receive() {
                 let (pose, header) = (s.payload(), s.user_header());
+                if header.t_fusion_out_nanos < t_start {
+                    continue;
+                }
                 let series = capture
                     .unfiltered
                     .entry(target.clone())
@@ -210,7 +215,7 @@ pub fn collect(
         for sub in truth.values_mut().flatten() {
             while let Ok(Some(s)) = sub.receive() {
                 let h = s.user_header();
-                if !h.device.is_valid() {
+                if !h.device.is_valid() || h.t_publish_nanos < t_start {
                     continue;
                 }
                 let key = truth_key(h.device.as_str(), s.payload().sensor);
@@ -235,7 +240,10 @@ pub fn collect(
         if let Some(sub) = &mut raw {
             while let Ok(Some(s)) = sub.receive() {
                 let h = s.user_header();
-                if !h.device.is_valid() || h.t_sample_nanos == 0 || h.t_sample_nanos < t_start / 2 {
+                if h.t_publish_nanos < t_start {
+                    continue;
+                }
+                if !h.device.is_valid() || h.t_sample_nanos == 0 {
                     capture.raw_rejected += 1;
                     continue;
                 }

@@ -59,6 +59,11 @@ type DrawResult<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::Er
 
 /// Something that can be drawn on any backend.
 pub trait Figure {
+    /// Size in pixels.
+    fn size(&self) -> (u32, u32) {
+        SIZE
+    }
+
     /// Draws the figure on `root` (already filled white).
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB>;
 }
@@ -87,13 +92,13 @@ pub fn write(figure: &impl Figure, dir: &Path, stem: &str) -> Result<Vec<PathBuf
         detail: e.to_string(),
     };
     {
-        let root = SVGBackend::new(&svg, SIZE).into_drawing_area();
+        let root = SVGBackend::new(&svg, figure.size()).into_drawing_area();
         root.fill(&WHITE).map_err(|e| fail(&svg, &e))?;
         figure.draw(&root).map_err(|e| fail(&svg, &e))?;
         root.present().map_err(|e| fail(&svg, &e))?;
     }
     {
-        let root = BitMapBackend::new(&png, SIZE).into_drawing_area();
+        let root = BitMapBackend::new(&png, figure.size()).into_drawing_area();
         root.fill(&WHITE).map_err(|e| fail(&png, &e))?;
         figure.draw(&root).map_err(|e| fail(&png, &e))?;
         root.present().map_err(|e| fail(&png, &e))?;
@@ -153,6 +158,7 @@ impl Figure for ErrorOverTime<'_> {
                 .configure_mesh()
                 .x_desc("time [s]")
                 .y_desc(*label)
+                .y_label_formatter(&|v| tick(*v, hi - lo))
                 .label_style((FONT, 16))
                 .axis_desc_style((FONT, 18))
                 .draw()?;
@@ -170,6 +176,7 @@ impl Figure for ErrorOverTime<'_> {
             }
             chart
                 .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .label_font((FONT, 16))
@@ -194,6 +201,20 @@ fn bin(values: &[f64], range: (f64, f64), bins: usize) -> (Vec<u32>, usize) {
         }
     }
     (counts, outside)
+}
+
+/// A tick label with as many decimals as a span of `span` needs.
+fn tick(v: f64, span: f64) -> String {
+    let v = if v.abs() < span * 1e-9 { 0.0 } else { v };
+    if span >= 20.0 {
+        format!("{v:.0}")
+    } else if span >= 2.0 {
+        format!("{v:.1}")
+    } else if span >= 0.2 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    }
 }
 
 /// One histogram panel.
@@ -225,6 +246,8 @@ fn histogram<DB: DrawingBackend>(
         .x_desc(x_desc)
         .y_desc("count")
         .x_labels(5)
+        .x_label_formatter(&|v| tick(*v, range.1 - range.0))
+        .y_label_formatter(&|v| format!("{v:.0}"))
         .label_style((FONT, 14))
         .axis_desc_style((FONT, 15))
         .draw()?;
@@ -305,9 +328,15 @@ impl Figure for LatencyHistograms<'_> {
                 .get(((sorted.len() as f64) * 0.995) as usize)
                 .or(sorted.last())
                 .copied()
-                .unwrap_or(1.0)
-                .max(1e-3);
-            histogram(area, name, "µs", v, (0.0, hi * 1.02), AXIS_COLOURS[2])?;
+                .unwrap_or(0.0);
+            // A stage the stamps cannot resolve (a simulated device reads
+            // its samples the instant it takes them) is all zero.
+            let (hi, caption) = if hi <= 0.0 {
+                (1.0, format!("{name}: all 0"))
+            } else {
+                (hi, (*name).to_owned())
+            };
+            histogram(area, &caption, "µs", v, (0.0, hi * 1.02), AXIS_COLOURS[2])?;
         }
         Ok(())
     }
@@ -325,6 +354,12 @@ pub struct Trajectory<'a> {
 }
 
 impl Figure for Trajectory<'_> {
+    fn size(&self) -> (u32, u32) {
+        // Three panels side by side whose plotting areas are about square,
+        // so one metre is as long on both axes.
+        (1500, 590)
+    }
+
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
         let root = root.titled(&self.title, (FONT, 26))?;
         let panels = root.split_evenly((1, 3));

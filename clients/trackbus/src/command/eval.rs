@@ -218,7 +218,8 @@ fn gather(source: &Source, want: Want) -> anyhow::Result<(Capture, Option<Lab>)>
         None => None,
     };
     if let Some(path) = &source.from {
-        return Ok((read_recording(path, &want.targets)?, lab));
+        let (capture, recorded_lab) = read_recording(path, &want.targets)?;
+        return Ok((capture, lab.or(recorded_lab)));
     }
     let bus_name = source
         .bus
@@ -258,14 +259,18 @@ fn gather(source: &Source, want: Want) -> anyhow::Result<(Capture, Option<Lab>)>
     Ok((capture, lab))
 }
 
-/// The capture of a recording: the one place that reads recordings.
-fn read_recording(path: &Path, targets: &[String]) -> anyhow::Result<Capture> {
+/// The capture of a recording, and the lab recorded in it: the one place
+/// that reads recordings.
+fn read_recording(path: &Path, targets: &[String]) -> anyhow::Result<(Capture, Option<Lab>)> {
     let rec = trackbus_record::Recording::load(path)
         .with_context(|| format!("cannot read the recording {}", path.display()))?;
-    Ok(trackbus_eval::recorded::capture_of(
-        &rec,
-        targets,
-        &path.display().to_string(),
+    let lab = rec
+        .lab_toml
+        .as_deref()
+        .and_then(|text| Lab::parse(text, None).ok());
+    Ok((
+        trackbus_eval::recorded::capture_of(&rec, targets, &path.display().to_string()),
+        lab,
     ))
 }
 
@@ -493,10 +498,14 @@ fn run_volume(a: VolumeArgs) -> anyhow::Result<ExitCode> {
     for r in &rows {
         match &r.hull {
             Some(h) => println!(
-                "  {:<16} {:>8} {:>12.5} {:>10.4} {:>8}   {:.3} × {:.3} × {:.3}",
+                "  {:<16} {:>8} {:>12} {:>10.4} {:>8}   {:.3} × {:.3} × {:.3}",
                 r.target,
                 h.points,
-                h.volume_m3,
+                if h.volume_m3 >= 0.01 {
+                    format!("{:.4}", h.volume_m3)
+                } else {
+                    format!("{:.3e}", h.volume_m3)
+                },
                 h.area_m2,
                 h.corners,
                 h.max_m[0] - h.min_m[0],
