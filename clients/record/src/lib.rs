@@ -143,6 +143,9 @@ impl Clock {
     /// Measures the offset now.
     pub fn measure() -> Self {
         let mono = trackbus_schema::now_nanos();
+        // The one wall-clock read: MCAP times are Unix time; every stamp on
+        // the bus stays monotonic.
+        #[allow(clippy::disallowed_methods)]
         let unix = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_nanos() as i128)

@@ -93,6 +93,9 @@ pub struct Message {
 }
 
 /// What a recording holds, in file order.
+// Messages are nearly every entry: boxing them would cost an allocation
+// each for the rare attachment's sake.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum Entry {
     /// A message.
