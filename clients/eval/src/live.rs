@@ -21,18 +21,12 @@ use trackbus_schema::{
 
 use crate::series::{Capture, Series, Stamps, sensor_key, truth_key};
 
-/// The service carrying the poses of `target` before its filter.
-///
-/// The one place that knows its name: `<bus>/v1/pose/<target>/unfiltered`,
+/// The service carrying the poses of `target` before its filter:
+/// `<bus>/v1/pose/<target>/unfiltered` ([`BusName::unfiltered_pose_service`]),
 /// [`Pose`] + [`PoseHeader`], published by the fusion service for targets
-/// that have a filter.
+/// that have a filter. The one place the collector names it.
 pub fn unfiltered_service(bus: &BusName, target: &Name) -> Result<ServiceName, NameError> {
-    let name = format!("{bus}/{LAYOUT_VERSION}/pose/{target}/unfiltered");
-    ServiceName::new(&name).map_err(|_| NameError::TooLong {
-        len: name.len(),
-        name,
-        max: 255,
-    })
+    bus.unfiltered_pose_service(target)
 }
 
 /// What to collect.
