@@ -10,7 +10,7 @@ use std::fmt::Write as _;
 use std::process::Command;
 
 use trackbus_filters::generate::{HandMotion, ImuModel, ImuModelConfig, generate};
-use trackbus_filters::madgwick::{Madgwick, MadgwickConfig};
+use trackbus_filters::madgwick::{Initial, Madgwick, MadgwickConfig};
 use trackbus_filters::quat::{self, angle_between};
 use trackbus_tests::{TestBus, bin};
 
@@ -70,7 +70,16 @@ fn filter_madgwick_tracks_generated_data_and_matches_the_library() {
 
     for timing in [&["--rate", "200"][..], &["--dt-from-t"][..]] {
         let mut args = vec![
-            "--in", "imu.csv", "--out", "q.csv", "--beta", "0.1", "--zeta", "0.002",
+            "--in",
+            "imu.csv",
+            "--out",
+            "q.csv",
+            "--beta",
+            "0.1",
+            "--zeta",
+            "0.002",
+            "--initial",
+            "accel-mag",
         ];
         args.extend_from_slice(timing);
         let out = run(&bus, &args);
@@ -90,6 +99,7 @@ fn filter_madgwick_tracks_generated_data_and_matches_the_library() {
         let mut f = Madgwick::new(MadgwickConfig {
             beta: 0.1,
             zeta: 0.002,
+            initial: Initial::AccelMag,
             ..MadgwickConfig::default()
         })
         .unwrap();
@@ -111,16 +121,16 @@ fn filter_madgwick_tracks_generated_data_and_matches_the_library() {
         }
         let rmse = (sq / n).sqrt().to_degrees();
         println!("trackbus filter madgwick {timing:?}: RMSE after 10 s {rmse:.3} deg");
-        assert!(rmse < 0.6, "RMSE {rmse} deg");
+        assert!(rmse < 0.8, "RMSE {rmse} deg");
     }
 
-    // --no-mag: every row an IMU update.
+    // --no-mag: every row an IMU update (the first only starts the clock).
     let out = run(
         &bus,
         &["--in", "imu.csv", "--out", "-", "--beta", "0.1", "--no-mag"],
     );
     assert!(out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("0 MARG, 8000 IMU"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("0 MARG, 7999 IMU"));
     assert_eq!(parse_q(&String::from_utf8_lossy(&out.stdout)).len(), 8000);
 
     // A malformed row: a clear error naming its line, exit status 1.

@@ -174,22 +174,21 @@ fn a_marg_target_gets_orientation_poses_that_track_the_truth() {
             hand_raw.rmse_deg(),
             hand.rmse_deg(),
         );
-        // The bound: what the filter does on this motion off the bus (see
-        // docs/filters.md: 0.36° RMSE on the generator's hand motion), with
-        // room for this trajectory.
-        assert!(wrist.rmse_deg() < 2.0, "wrist RMSE {}", wrist.rmse_deg());
+        // Measured here: wrist 0.31° RMSE (worst 0.81°), hand 0.21°
+        // unfiltered, 0.18° filtered; the bounds leave about 2×.
+        assert!(wrist.rmse_deg() < 0.6, "wrist RMSE {}", wrist.rmse_deg());
         assert!(
-            hand_raw.rmse_deg() < 2.0,
+            hand_raw.rmse_deg() < 0.5,
             "hand RMSE {}",
             hand_raw.rmse_deg()
         );
         assert!(
-            hand.rmse_deg() < 3.0,
+            hand.rmse_deg() < 0.5,
             "hand filtered RMSE {}",
             hand.rmse_deg()
         );
         assert!(
-            wrist.worst.to_degrees() < 6.0,
+            wrist.worst.to_degrees() < 2.0,
             "wrist worst {}",
             wrist.worst.to_degrees()
         );
