@@ -172,8 +172,14 @@ impl Output {
         if pose_published {
             bits |= status::POSE;
         }
-        if let Some(sensor) = self.options.hits_sensor {
-            self.publish_hits(rep, t_read, sensor, bits, pipeline.tick_hz());
+        if self.options.publish_hits {
+            self.publish_hits(
+                rep,
+                t_read,
+                self.options.hits_sensor,
+                bits,
+                pipeline.tick_hz(),
+            );
         }
         self.publisher.wake();
         if let Some(rate) = self.summary.due() {

@@ -276,9 +276,13 @@ pub struct LighthouseOptions {
     #[serde(default)]
     pub sensor: u16,
     /// Sensor index the raw hits of every sweep are published under (with
-    /// the driver's status bits); absent: not published.
+    /// the driver's status bits).
     #[serde(default = "default_hits_sensor")]
-    pub hits_sensor: Option<u16>,
+    pub hits_sensor: u16,
+    /// Publish the raw hits of every sweep (false: only poses; the device
+    /// then looks silent to the fusion service while no pose is solved).
+    #[serde(default = "default_true")]
+    pub publish_hits: bool,
     /// Without a valid frame for this long, the driver reopens the port, ms.
     #[serde(default = "default_watchdog")]
     pub watchdog_ms: u64,
@@ -311,8 +315,11 @@ fn default_max_residual() -> f64 {
 fn default_memory_ms() -> u64 {
     200
 }
-fn default_hits_sensor() -> Option<u16> {
-    Some(1)
+fn default_hits_sensor() -> u16 {
+    1
+}
+fn default_true() -> bool {
+    true
 }
 fn default_watchdog() -> u64 {
     1000
@@ -361,6 +368,7 @@ impl Default for LighthouseOptions {
             memory_ms: default_memory_ms(),
             sensor: 0,
             hits_sensor: default_hits_sensor(),
+            publish_hits: true,
             watchdog_ms: default_watchdog(),
             reconnect_backoff_ms: default_backoff(),
             max_reconnect_backoff_ms: default_max_backoff(),
@@ -451,19 +459,14 @@ impl LighthouseOptions {
                 self.memory_ms
             ));
         }
-        if self.hits_sensor == Some(self.sensor) {
+        if self.publish_hits && self.hits_sensor == self.sensor {
             out.push(format!(
-                "lighthouse hits_sensor = {} is the pose's sensor; give another index or leave it out",
+                "lighthouse hits_sensor = {} is the pose's sensor; give another index (or publish_hits = false)",
                 self.sensor
             ));
         }
-        for (name, v) in [
-            ("sensor", Some(self.sensor)),
-            ("hits_sensor", self.hits_sensor),
-        ] {
-            if let Some(v) = v
-                && v >= 32
-            {
+        for (name, v) in [("sensor", self.sensor), ("hits_sensor", self.hits_sensor)] {
+            if v >= 32 {
                 out.push(format!("lighthouse {name} = {v} is out of range: 0 to 31"));
             }
         }
