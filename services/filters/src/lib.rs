@@ -11,11 +11,14 @@
 //!   for the simulated IMU of `trackbus-sim`;
 //! - [`csv`]: the offline `t,gx,gy,gz,ax,ay,az,mx,my,mz` → `t,qw,qx,qy,qz`
 //!   run of the same filter behind `trackbus filter madgwick`;
+//! - [`opto`]: seed 001's opto-inertial position (eq. 1–3, pinhole option),
+//!   z-crosstalk fit (eq. 4–7) and optical yaw (eq. 8);
 //! - [`quat`]: the quaternion helpers they share.
 
 pub mod csv;
 pub mod generate;
 pub mod madgwick;
+pub mod opto;
 pub mod quat;
 pub mod smooth;
 
