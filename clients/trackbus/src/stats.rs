@@ -11,12 +11,17 @@ use hdrhistogram::Histogram;
 /// vector sorted at the end: constant memory whatever the duration, and a
 /// histogram to print.
 #[derive(Debug, Clone)]
-pub struct Dist(Histogram<u64>);
+pub struct Dist(Histogram<u64>, u64, u64);
 
 impl Default for Dist {
     fn default() -> Self {
-        // Auto-resizing: any u64 fits.
-        Self(Histogram::new(3).unwrap_or_else(|_| unreachable!("3 significant figures is valid")))
+        // Auto-resizing: any u64 fits. The exact least and largest values
+        // are kept beside it (the histogram knows them to 0.1 %).
+        Self(
+            Histogram::new(3).unwrap_or_else(|_| unreachable!("3 significant figures is valid")),
+            u64::MAX,
+            0,
+        )
     }
 }
 
@@ -28,6 +33,8 @@ impl Dist {
         if self.0.record(v).is_err() {
             self.0.saturating_record(v);
         }
+        self.1 = self.1.min(v);
+        self.2 = self.2.max(v);
     }
 
     /// Values counted.
@@ -43,6 +50,8 @@ impl Dist {
     /// Adds every value of `other`.
     pub fn merge(&mut self, other: &Dist) {
         let _ = self.0.add(&other.0);
+        self.1 = self.1.min(other.1);
+        self.2 = self.2.max(other.2);
     }
 
     /// Percentiles of the values counted.
@@ -51,13 +60,16 @@ impl Dist {
         if h.is_empty() {
             return Percentiles::default();
         }
+        // A percentile is never outside the values seen: a constant delay
+        // reads exactly.
+        let q = |x: f64| h.value_at_quantile(x).clamp(self.1, self.2);
         Percentiles {
             n: usize::try_from(h.len()).unwrap_or(usize::MAX),
-            p50: h.value_at_quantile(0.50),
-            p90: h.value_at_quantile(0.90),
-            p99: h.value_at_quantile(0.99),
-            p999: h.value_at_quantile(0.999),
-            max: h.max(),
+            p50: q(0.50),
+            p90: q(0.90),
+            p99: q(0.99),
+            p999: q(0.999),
+            max: self.2,
         }
     }
 
@@ -170,6 +182,13 @@ mod tests {
             assert!((a as f64 - b as f64).abs() <= b as f64 * 1e-3, "{a} vs {b}");
         }
         assert_eq!(Dist::default().percentiles(), Percentiles::default());
+        // A constant reads exactly (the histogram alone rounds up 0.05 %).
+        let mut c = Dist::default();
+        for _ in 0..100 {
+            c.push(15_000_000);
+        }
+        let p = c.percentiles();
+        assert_eq!((p.p50, p.p99, p.max), (15_000_000, 15_000_000, 15_000_000));
         let bars = d.bars(8, 40);
         assert_eq!(bars.len(), 8);
         let total: u64 = bars

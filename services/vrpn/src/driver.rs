@@ -224,26 +224,21 @@ impl BusSink {
         let secs = self.window_start.elapsed().as_secs_f64().max(1e-3);
         let window_poses = stats.poses - self.previous.poses;
         let window_udp = stats.poses_udp - self.previous.poses_udp;
-        let udp_pct = if window_poses > 0 {
-            format!("{:.0}", 100.0 * window_udp as f64 / window_poses as f64)
-        } else {
-            "-".to_owned()
-        };
+        // Numbers stay numbers in the JSON log (a field that is unknown in
+        // this window is left out, not written as "-").
+        let round1 = |x: f64| (x * 10.0).round() / 10.0;
+        let udp_pct =
+            (window_poses > 0).then(|| (100.0 * window_udp as f64 / window_poses as f64).round());
         let vel_hz = (stats.velocity - self.previous.velocity) as f64 / secs;
         let rate = rate.unwrap_or(window_poses as f64 / secs);
-        let (p50, max) = match excess {
-            Some((a, b)) => (a.to_string(), b.to_string()),
-            None => ("-".to_owned(), "-".to_owned()),
-        };
-        let rtt = stats
-            .rtt_nanos
-            .map_or("-".to_owned(), |r| format!("{:.2}", r as f64 / 1e6));
+        let (p50, max) = (excess.map(|e| e.0), excess.map(|e| e.1));
+        let rtt = stats.rtt_nanos.map(|r| (r as f64 / 1e4).round() / 100.0);
         let c = self.publisher.counters();
         let lost_on_bus = self.publisher.lost_on_bus();
         tracing::info!(
             lost_on_bus,
             link = stats.link.as_str(),
-            rate_hz = %format!("{rate:.1}"),
+            rate_hz = round1(rate),
             sensors = self.window_sensors.count_ones(),
             published = c.published,
             publish_failed = c.failed,
@@ -255,11 +250,11 @@ impl BusSink {
             invalid = stats.invalid,
             filtered = stats.filtered,
             foreign = stats.foreign_datagrams,
-            udp_pct = %udp_pct,
-            vel_hz = %format!("{vel_hz:.1}"),
-            rtt_ms = %rtt,
-            clock_excess_p50_us = %p50,
-            clock_excess_max_us = %max,
+            udp_pct,
+            vel_hz = round1(vel_hz),
+            rtt_ms = rtt,
+            clock_excess_p50_us = p50,
+            clock_excess_max_us = max,
             "{msg}"
         );
         self.previous = Previous {

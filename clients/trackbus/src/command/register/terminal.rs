@@ -151,14 +151,9 @@ impl RawTerminal {
 
     /// The terminal size (columns, rows); 80×24 when unknown.
     pub fn size() -> (usize, usize) {
-        // SAFETY: a zeroed winsize is a valid out-parameter for TIOCGWINSZ.
-        let mut ws: libc::winsize = unsafe { std::mem::zeroed() };
-        // SAFETY: TIOCGWINSZ on stdout with a valid pointer.
-        let ok = unsafe { libc::ioctl(libc::STDOUT_FILENO, libc::TIOCGWINSZ, &mut ws) } == 0;
-        if ok && ws.ws_col > 0 && ws.ws_row > 0 {
-            (usize::from(ws.ws_col), usize::from(ws.ws_row))
-        } else {
-            (80, 24)
+        match crossterm::terminal::size() {
+            Ok((c, r)) if c > 0 && r > 0 => (usize::from(c), usize::from(r)),
+            _ => (80, 24),
         }
     }
 
@@ -166,7 +161,8 @@ impl RawTerminal {
     pub fn draw(&mut self, lines: &[String]) -> io::Result<()> {
         let (cols, rows) = Self::size();
         let mut frame = String::from("\x1b[H");
-        for (i, line) in lines.iter().take(rows).enumerate() {
+        let wrapped = wrap_lines(lines, cols);
+        for (i, line) in wrapped.iter().take(rows).enumerate() {
             if i > 0 {
                 frame.push_str("\r\n");
             }
@@ -197,6 +193,27 @@ impl Drop for RawTerminal {
     fn drop(&mut self) {
         restore();
     }
+}
+
+/// `lines` wrapped at word boundaries to `cols` visible columns (textwrap;
+/// escape sequences do not count), so a narrow terminal shows every word
+/// instead of cutting sentences off. Continuations keep the line's indent.
+pub fn wrap_lines(lines: &[String], cols: usize) -> Vec<String> {
+    let mut out = Vec::with_capacity(lines.len());
+    for line in lines {
+        if line.is_empty() {
+            out.push(String::new());
+            continue;
+        }
+        let indent: String = line.chars().take_while(|c| *c == ' ').collect();
+        let options = textwrap::Options::new(cols.max(8)).subsequent_indent(&indent);
+        out.extend(
+            textwrap::wrap(line, options)
+                .into_iter()
+                .map(|l| l.into_owned()),
+        );
+    }
+    out
 }
 
 /// Cuts `line` to `cols` visible characters (escape sequences do not count).
@@ -344,6 +361,29 @@ pub fn bar(fraction: f64, width: usize) -> String {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn narrow_terminals_wrap_instead_of_cutting() {
+        let lines = vec![
+            "Hold the sensor still at the first point, and once it has settled press space."
+                .to_owned(),
+            String::new(),
+            "  \x1b[1mindented\x1b[0m continuation of a line that is long".to_owned(),
+        ];
+        let w = wrap_lines(&lines, 24);
+        assert!(w.len() > lines.len(), "{w:#?}");
+        assert!(w.iter().all(|l| width(l) <= 24), "{w:#?}");
+        let joined = w.join(" ");
+        for word in ["once", "it", "has", "settled", "space.", "long"] {
+            assert!(
+                joined.split_whitespace().any(|x| x.contains(word)),
+                "{word}: {w:#?}"
+            );
+        }
+        assert!(w.iter().any(|l| l.is_empty()), "blank lines stay");
+        let cont = w.iter().position(|l| l.contains("indented")).unwrap();
+        assert!(w[cont + 1].starts_with("  "), "{w:#?}");
+    }
+
     use super::*;
 
     #[test]
