@@ -546,25 +546,30 @@ mod tests {
 /// What the fusion service does to a target's samples beyond registration,
 /// for `--check`: the Madgwick filter on a MARG device, the smoothing filter
 /// (and where its unfiltered poses go).
-fn target_filters(
-    lab: &Lab,
-    t: &trackbus_support::lab::Target,
-    bus: &str,
-) -> Option<String> {
-    let marg = lab.device(t.device.as_str()).is_some_and(|d| match d.config.kind() {
-        trackbus_support::lab::DriverKind::Marg => true,
-        trackbus_support::lab::DriverKind::Sim => d.config.sim_options().imu.is_some(),
-        _ => t.config.madgwick.is_some(),
-    });
+fn target_filters(lab: &Lab, t: &trackbus_support::lab::Target, bus: &str) -> Option<String> {
+    let marg = lab
+        .device(t.device.as_str())
+        .is_some_and(|d| match d.config.kind() {
+            trackbus_support::lab::DriverKind::Marg => true,
+            trackbus_support::lab::DriverKind::Sim => d.config.sim_options().imu.is_some(),
+            _ => t.config.madgwick.is_some(),
+        });
     let mut parts = Vec::new();
     if marg {
         let m = t.config.madgwick.unwrap_or_default();
         parts.push(format!(
-            "orientation from MARG samples by Madgwick (beta {}, zeta {}, initial {:?}, {})",
+            "orientation from MARG samples by Madgwick (beta {}, zeta {}, initial {}, {})",
             m.beta,
             m.zeta,
-            m.initial,
-            if m.use_mag { "with magnetometer" } else { "IMU only" }
+            match m.initial {
+                trackbus_support::lab::InitialAlignment::Identity => "identity",
+                trackbus_support::lab::InitialAlignment::AccelMag => "accel-mag",
+            },
+            if m.use_mag {
+                "with magnetometer"
+            } else {
+                "IMU only"
+            }
         ));
     }
     if let Some(f) = &t.config.filter {

@@ -1060,7 +1060,11 @@ impl Lab {
                     },
                 ));
             }
-            if config.madgwick.is_some() && !device.config.kind().may_send_marg() {
+            let sends_marg = match device.config.kind() {
+                DriverKind::Sim => device.config.sim_options().imu.is_some(),
+                k => k.may_send_marg(),
+            };
+            if config.madgwick.is_some() && !sends_marg {
                 return Err(invalid(
                     span,
                     LabProblem::Target {

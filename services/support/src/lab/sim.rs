@@ -302,17 +302,26 @@ impl SimImu {
             }
         }
         if !(self.field_ut.is_finite() && self.field_ut > 0.0 && self.field_ut < 1e4) {
-            out.push(format!("imu.field_ut = {} must be > 0 (25 to 65 on earth)", self.field_ut));
+            out.push(format!(
+                "imu.field_ut = {} must be > 0 (25 to 65 on earth)",
+                self.field_ut
+            ));
         }
         if !(self.dip_deg.is_finite() && self.dip_deg.abs() <= 90.0) {
             out.push(format!("imu.dip_deg = {} must be within ±90", self.dip_deg));
         }
-        if self.gyro_bias_deg_s.iter().any(|b| !(b.is_finite() && b.abs() < 1000.0)) {
+        if self
+            .gyro_bias_deg_s
+            .iter()
+            .any(|b| !(b.is_finite() && b.abs() < 1000.0))
+        {
             out.push("imu.gyro_bias_deg_s must be finite numbers below 1000 °/s".to_owned());
         }
         for [a, b] in &self.mag_dropouts_s {
             if !(a.is_finite() && b.is_finite() && a < b) {
-                out.push(format!("imu.mag_dropouts_s: [{a}, {b}] is not an interval (start < end)"));
+                out.push(format!(
+                    "imu.mag_dropouts_s: [{a}, {b}] is not an interval (start < end)"
+                ));
             }
         }
         out
@@ -376,7 +385,10 @@ impl SimOptions {
             out.extend(imu.problems());
         }
         if !self.epoch_s.is_finite() {
-            out.push(format!("epoch_s = {} must be a finite number", self.epoch_s));
+            out.push(format!(
+                "epoch_s = {} must be a finite number",
+                self.epoch_s
+            ));
         }
         if !self.tracker_from_display.is_finite() {
             out.push("tracker_from_display holds a non-finite number".to_owned());

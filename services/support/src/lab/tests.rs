@@ -264,3 +264,41 @@ fn a_sim_sensor_with_non_finite_numbers_is_refused() {
         assert!(msg.contains("sensors[0]"), "{field}: {msg}");
     }
 }
+
+/// Issue 9: a target's madgwick/filter tables are checked with the lab,
+/// and a madgwick table on a device that sends no MARG samples is refused.
+#[test]
+fn target_filters_are_checked_and_madgwick_needs_a_marg_device() {
+    let imu = "[devices.imu]\ndriver = \"sim\"\n[devices.imu.sim.imu]\ndip_deg = 60\n";
+    let ok = format!(
+        "{imu}[targets.hand]\ndevice = \"imu\"\nmadgwick = {{ beta = 0.05, zeta = 0.01, initial = \"accel-mag\" }}\nfilter = {{ kind = \"moving-average\", window = 8 }}\n"
+    );
+    let lab = Lab::parse(&ok, None).unwrap();
+    assert_eq!(
+        lab.targets[0].config.filter,
+        Some(FilterOptions::MovingAverage { window: 8 })
+    );
+    assert_eq!(lab.targets[0].config.madgwick.unwrap().zeta, 0.01);
+    for (bad, needle) in [
+        (
+            format!("{imu}[targets.hand]\ndevice = \"imu\"\nmadgwick = {{ beta = -1 }}\n"),
+            "madgwick.beta",
+        ),
+        (
+            format!("{imu}[targets.hand]\ndevice = \"imu\"\nfilter = {{ kind = \"moving-average\", window = 0 }}\n"),
+            "filter.window",
+        ),
+        (
+            "[devices.a]\ndriver = \"sim\"\n[targets.t]\ndevice = \"a\"\nmadgwick = { beta = 0.1 }\n"
+                .to_owned(),
+            "sends no MARG samples",
+        ),
+        (
+            format!("{imu}[targets.hand]\ndevice = \"imu\"\nfilter = {{ kind = \"one-euro\", min_cutoff_hz = 1, speed = 2 }}\n"),
+            "speed",
+        ),
+    ] {
+        let msg = err_text(&Lab::parse(&bad, None).unwrap_err());
+        assert!(msg.contains(needle), "{needle}: {msg}");
+    }
+}
