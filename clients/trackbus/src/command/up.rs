@@ -525,24 +525,6 @@ fn apply_lab_change(r: &mut Running) -> String {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn fusion_fingerprint_ignores_device_options_but_not_targets() {
-        let a = Lab::parse(DEMO_LAB, None).unwrap();
-        let b = Lab::parse(&DEMO_LAB.replace("rate_hz = 240", "rate_hz = 120"), None).unwrap();
-        assert_eq!(fusion_fingerprint(&a), fusion_fingerprint(&b));
-        assert_ne!(
-            fingerprint(&a.devices[0].config),
-            fingerprint(&b.devices[0].config)
-        );
-        let c = Lab::parse(&DEMO_LAB.replace("glasses = true", "glasses = false"), None).unwrap();
-        assert_ne!(fusion_fingerprint(&a), fusion_fingerprint(&c));
-    }
-}
-
 /// What the fusion service does to a target's samples beyond registration,
 /// for `--check`: the Madgwick filter on a MARG device, the smoothing filter
 /// (and where its unfiltered poses go).
@@ -580,4 +562,22 @@ fn target_filters(lab: &Lab, t: &trackbus_support::lab::Target, bus: &str) -> Op
         ));
     }
     (!parts.is_empty()).then(|| parts.join("; "))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fusion_fingerprint_ignores_device_options_but_not_targets() {
+        let a = Lab::parse(DEMO_LAB, None).unwrap();
+        let b = Lab::parse(&DEMO_LAB.replace("rate_hz = 240", "rate_hz = 120"), None).unwrap();
+        assert_eq!(fusion_fingerprint(&a), fusion_fingerprint(&b));
+        assert_ne!(
+            fingerprint(&a.devices[0].config),
+            fingerprint(&b.devices[0].config)
+        );
+        let c = Lab::parse(&DEMO_LAB.replace("glasses = true", "glasses = false"), None).unwrap();
+        assert_ne!(fusion_fingerprint(&a), fusion_fingerprint(&c));
+    }
 }
