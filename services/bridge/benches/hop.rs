@@ -157,7 +157,7 @@ fn reader(
 fn zenoh_baseline() -> Histogram<u64> {
     let port = free_port();
     let ep = format!("tcp/127.0.0.1:{port}");
-    let a = zenoh::open(trackbus_bridge::run::zenoh_config(None, &[ep.clone()], &[]).unwrap())
+    let a = zenoh::open(trackbus_bridge::run::zenoh_config(None, std::slice::from_ref(&ep), &[]).unwrap())
         .wait()
         .unwrap();
     let b = zenoh::open(trackbus_bridge::run::zenoh_config(None, &[], &[ep]).unwrap())
@@ -209,8 +209,7 @@ fn zenoh_baseline() -> Histogram<u64> {
     th.join().unwrap();
     let _ = a.close().wait();
     let _ = b.close().wait();
-    let h = hist.lock().unwrap().clone();
-    h
+    hist.lock().unwrap().clone()
 }
 
 fn main() {

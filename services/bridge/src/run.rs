@@ -1196,6 +1196,12 @@ fn open_raw(
         .ok()
 }
 
+/// A publisher on the local raw queue and its event's notifier.
+type RawPort = (
+    Publisher<ipc::Service, RawSample, RawHeader>,
+    Option<Notifier<ipc::Service>>,
+);
+
 /// Tracking host: remote drivers' samples from `<prefix>/raw/*` into the
 /// local raw queue, checked as the fusion service checks them, device and
 /// session kept, stamps converted.
@@ -1207,10 +1213,7 @@ fn raw_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
         .wait()
         .map_err(zerr)?;
     let prefix = ctx.key("raw/");
-    let mut port: Option<(
-        Publisher<ipc::Service, RawSample, RawHeader>,
-        Option<Notifier<ipc::Service>>,
-    )> = None;
+    let mut port: Option<RawPort> = None;
     let mut said = false;
     while !ctx.shutdown.requested() {
         if port.is_none() {
