@@ -72,23 +72,40 @@ impl BoardClock {
     }
 
     /// A frame made at board time `board_nanos` arrived at `host_nanos`.
+    /// An offset more than [`BoardClock::JUMP_NANOS`] from the estimate
+    /// means the board restarted (its counter began again) or a stall
+    /// delivered old frames: the estimate starts over from it, and the
+    /// smallest delay wins again from there.
     pub fn observe(&mut self, board_nanos: u64, host_nanos: u64) {
+        let off = i128::from(host_nanos) - i128::from(board_nanos);
+        if let Some(est) = self.offset()
+            && (off - est).abs() > i128::from(Self::JUMP_NANOS)
+        {
+            self.reset();
+            self.window_start = host_nanos;
+        }
         if host_nanos.saturating_sub(self.window_start) > self.window_nanos {
             self.previous = self.current;
             self.current = None;
             self.window_start = host_nanos;
         }
-        let off = i128::from(host_nanos) - i128::from(board_nanos);
         self.current = Some(self.current.map_or(off, |c| c.min(off)));
+    }
+
+    /// Larger changes of the offset than this restart the estimate, ns.
+    pub const JUMP_NANOS: u64 = 100_000_000;
+
+    fn offset(&self) -> Option<i128> {
+        match (self.current, self.previous) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (Some(a), None) | (None, Some(a)) => Some(a),
+            (None, None) => None,
+        }
     }
 
     /// Host time of board time `board_nanos`, once anything was observed.
     pub fn host(&self, board_nanos: f64) -> Option<u64> {
-        let off = match (self.current, self.previous) {
-            (Some(a), Some(b)) => a.min(b),
-            (Some(a), None) | (None, Some(a)) => a,
-            (None, None) => return None,
-        };
+        let off = self.offset()?;
         let t = board_nanos.round() as i128 + off;
         u64::try_from(t).ok()
     }
@@ -418,6 +435,17 @@ mod tests {
         c.observe(2_000, 6_000 + 50);
         c.observe(3_000, 7_000 + 900);
         assert_eq!(c.host(10_000.0), Some(14_050));
+    }
+
+    #[test]
+    fn the_clock_follows_a_board_restart() {
+        let mut c = BoardClock::new(1_000_000_000);
+        let s = 1_000_000_000u64;
+        c.observe(50 * s, 60 * s + 100);
+        assert_eq!(c.host((50 * s) as f64), Some(60 * s + 100));
+        // The board restarted: its counter is near 0 again.
+        c.observe(1_000, 61 * s + 1_000 + 80);
+        assert_eq!(c.host(2_000.0), Some(61 * s + 2_000 + 80));
     }
 
     fn conv() -> SweepConvention {
