@@ -599,6 +599,22 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_lab_with_a_lighthouse_device_parses_and_refuses_what_is_wrong() {
+        let ok = "[devices.lh]\ndriver = \"lighthouse\"\n[devices.lh.lighthouse]\nsource = \"sim\"\n[devices.lh.lighthouse.sim]\noccluded = [1]\n";
+        let lab = crate::Lab::parse(ok, None).unwrap();
+        let d = lab.device("lh").unwrap();
+        assert_eq!(d.config.kind(), crate::DriverKind::Lighthouse);
+        assert_eq!(d.config.kind().binary(), Some("trackbus-lighthouse"));
+        let unknown = ok.replace("occluded", "ocluded");
+        let e = crate::Lab::parse(&unknown, None).unwrap_err();
+        let msg = format!("{e}: {}", std::error::Error::source(&e).unwrap());
+        assert!(msg.contains("line 6") && msg.contains("ocluded"), "{msg}");
+        let serial = "[devices.lh]\ndriver = \"lighthouse\"\n[devices.lh.lighthouse]\nport = \"/dev/ttyACM0\"\n";
+        let e = crate::Lab::parse(serial, None).unwrap_err().to_string();
+        assert!(e.contains("photodiode layout"), "{e}");
+    }
+
+    #[test]
     fn defaults_depend_on_the_angle_model() {
         let mut o = LighthouseOptions::default();
         assert_eq!(o.start_deg(), [90.0, 90.0]);
