@@ -585,8 +585,15 @@ pub struct PoseJson {
     pub t_fusion_out_nanos: u64,
     /// Wire transit of the source sample.
     pub transit_nanos: u64,
-    /// Clock domain.
+    /// Clock domain the stamps came from (0: this host).
     pub clock: u32,
+    /// A bridged pose: the exporting bridge took it off the origin's bus
+    /// (0 unless bridged; absent in recordings before PoseHeader/v2).
+    #[serde(default)]
+    pub t_bridge_out_nanos: u64,
+    /// A bridged pose: the importing bridge published it here (0 unless bridged).
+    #[serde(default)]
+    pub t_bridge_in_nanos: u64,
     /// The samples the pose was computed from, newest first.
     pub sources: Vec<SourceJson>,
     /// Position in the display frame, metres.
@@ -641,6 +648,8 @@ impl PoseJson {
             t_fusion_out_nanos: h.t_fusion_out_nanos,
             transit_nanos: h.transit_nanos,
             clock: h.clock,
+            t_bridge_out_nanos: h.t_bridge_out_nanos,
+            t_bridge_in_nanos: h.t_bridge_in_nanos,
             sources,
             pos_m: nums(p.pos_m),
             wxyz: nums(p.wxyz),
@@ -676,6 +685,8 @@ impl PoseJson {
             transit_nanos: self.transit_nanos,
             source_count: self.sources.len() as u32,
             clock: self.clock,
+            t_bridge_out_nanos: self.t_bridge_out_nanos,
+            t_bridge_in_nanos: self.t_bridge_in_nanos,
             ..PoseHeader::default()
         };
         for (o, s) in h.sources.iter_mut().zip(&self.sources) {
@@ -741,6 +752,12 @@ pub struct TargetStatusJson {
     pub poses: u64,
     pub rate_hz: Num32,
     pub flags: u32,
+    #[serde(default)]
+    pub system: String,
+    #[serde(default)]
+    pub flaps: u32,
+    #[serde(default)]
+    pub stale_after_us: u32,
 }
 
 /// One bus status snapshot: the messages of `/status` (only the used
@@ -828,6 +845,9 @@ impl StatusJson {
                     poses: t.poses,
                     rate_hz: Num32(t.rate_hz),
                     flags: t.flags,
+                    system: lenient(&t.system),
+                    flaps: t.flaps,
+                    stale_after_us: t.stale_after_us,
                 })
                 .collect(),
         }
@@ -892,6 +912,9 @@ impl StatusJson {
                 poses: t.poses,
                 rate_hz: t.rate_hz.0,
                 flags: t.flags,
+                system: lenient_name("system", &t.system)?,
+                flaps: t.flaps,
+                stale_after_us: t.stale_after_us,
                 ..TargetStatus::default()
             };
         }
@@ -1124,6 +1147,8 @@ mod tests {
         h.sources[0].seq = 77;
         h.sources[1].device = Name::new("b").unwrap();
         h.sources[1].session = 66;
+        h.t_bridge_out_nanos = 11;
+        h.t_bridge_in_nanos = 12;
         let mut p = Pose::empty(Name::new("head").unwrap());
         p.pos_m = [0.1, 0.2, 0.3];
         p.wxyz = [0.0, 1.0, 0.0, 0.0];
@@ -1147,6 +1172,9 @@ mod tests {
         s.target_count = 1;
         s.targets[0].target = Name::new("t").unwrap();
         s.targets[0].poses = 10;
+        s.targets[0].system = Name::new("sys").unwrap();
+        s.targets[0].flaps = 2;
+        s.targets[0].stale_after_us = 20_000;
         let bytes = serde_json::to_vec(&StatusJson::encode(&s)).unwrap();
         let s2 = parse::<StatusJson>(STATUS_SCHEMA, &bytes)
             .unwrap()
