@@ -12,6 +12,7 @@
 
 pub mod devices;
 pub mod inertial;
+pub mod opto;
 pub mod reload;
 pub mod service;
 pub mod slot;
