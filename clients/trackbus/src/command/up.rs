@@ -371,7 +371,13 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
             let body = render_status(status.as_deref(), &rows, snapshot.as_ref());
             if ui {
                 next_draw = Instant::now() + Duration::from_millis(500);
-                let mut screen = String::from("\x1b[H\x1b[2J");
+                // Drawn only on a terminal (`ui`); crossterm's codes for
+                // "home, clear".
+                let mut screen = format!(
+                    "{}{}",
+                    crossterm::cursor::MoveTo(0, 0),
+                    crossterm::terminal::Clear(crossterm::terminal::ClearType::All)
+                );
                 screen.push_str(&format!(
                     "trackbus up — lab {} on bus {}   up {}s   (Ctrl-C stops everything)\n\n",
                     running.lab.lab.name.as_deref().unwrap_or("?"),
