@@ -23,9 +23,11 @@ use std::collections::VecDeque;
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use trackbus_filters::opto::{self, CameraModel, Crosstalk, HeadingCorrector, LedPair, OptoError};
+use trackbus_filters::opto::{PinholeModel, ScaleModel};
 use trackbus_filters::quat::{self, Quat};
 use trackbus_schema::{Blobs, Contributors, Marg};
 use trackbus_support::lab::MadgwickOptions;
+use trackbus_support::lab::opto::{OpticalModel, OpticalOptions};
 
 use crate::inertial::{Inertial, InertialSkip};
 
@@ -52,6 +54,39 @@ pub struct OptoSpec {
     pub max_wait_nanos: u64,
     /// Orientation filter settings.
     pub madgwick: MadgwickOptions,
+}
+
+/// The settings of a target's `optical` table.
+pub fn spec_of(o: &OpticalOptions, madgwick: MadgwickOptions) -> OptoSpec {
+    let model = match (o.model, o.pinhole) {
+        (OpticalModel::Pinhole, Some(p)) => CameraModel::Pinhole(PinholeModel {
+            focal: [p.fx, p.fy],
+            principal: [p.cx, p.cy],
+            led_spacing_m: o.led_spacing_m,
+            camera_height_m: p.camera_height_m,
+        }),
+        // The lab check refuses pinhole without intrinsics.
+        _ => CameraModel::Scale(ScaleModel {
+            cx: o.scale.cx,
+            cy: o.scale.cy,
+            cz: o.scale.cz,
+            principal: o.scale.principal,
+            z_offset: o.scale.z_offset_m,
+        }),
+    };
+    OptoSpec {
+        model,
+        baseline: o.baseline,
+        crosstalk: Crosstalk {
+            mx: o.crosstalk.mx,
+            my: o.crosstalk.my,
+        },
+        yaw_gain: o.yaw_gain,
+        yaw_offset: o.yaw_offset_deg.to_radians(),
+        occluded_after_nanos: o.occluded_after_ms.saturating_mul(1_000_000),
+        max_wait_nanos: 100_000_000,
+        madgwick,
+    }
 }
 
 /// What the fusion reports for a target at an IMU sample.
@@ -315,7 +350,7 @@ impl OptoFusion {
 mod tests {
     use super::*;
     use trackbus_filters::generate::{ImuModel, ImuModelConfig};
-    use trackbus_filters::opto::{PinholeModel, project_pinhole};
+    use trackbus_filters::opto::project_pinhole;
     use trackbus_schema::{Blob, MAX_BLOBS};
 
     const SPACING: f64 = 0.06;

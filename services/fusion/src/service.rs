@@ -118,6 +118,9 @@ pub struct Fusion<S: Service> {
     session: u64,
     devices: DeviceTable,
     targets: Vec<TargetState>,
+    /// Per target with an `optical` table: its camera device's index and
+    /// the opto-inertial state (seed 001).
+    opto: Vec<Option<(usize, crate::opto::OptoFusion)>>,
     frames: Vec<Frames>,
     registration: RegistrationState,
     raw: Subscriber<S, RawSample, RawHeader>,
@@ -394,6 +397,16 @@ impl<S: Service> Fusion<S> {
                 )
             })
             .collect();
+        let opto = lab
+            .targets
+            .iter()
+            .map(|t| {
+                let o = t.config.optical.as_ref()?;
+                let camera = devices.index_of(&Name::new(&o.camera).ok()?)?;
+                let spec = crate::opto::spec_of(o, t.config.madgwick.unwrap_or_default());
+                Some((camera, crate::opto::OptoFusion::new(spec)?))
+            })
+            .collect();
         let limits = Limits::of(&lab.fusion);
         let registration =
             RegistrationState::open(settings.registration_path.clone(), limits.workspace_m);
@@ -406,6 +419,7 @@ impl<S: Service> Fusion<S> {
             devices,
             frames: vec![Frames::identity(); n_targets],
             targets,
+            opto,
             registration,
             raw,
             raw_listener,
@@ -769,6 +783,16 @@ impl<S: Service> Fusion<S> {
             }
         };
         let period = self.devices.entries()[idx].period_nanos();
+        if let Input::Blobs(b) = &input {
+            // Camera frames feed the opto-inertial targets' state; their
+            // poses come at the IMU's samples.
+            for (camera, o) in self.opto.iter_mut().flatten() {
+                if *camera == idx {
+                    o.frame(sample_time(h), b);
+                }
+            }
+            return;
+        }
         for ti in 0..self.targets.len() {
             let spec = &self.targets[ti].spec;
             if spec.device != idx || spec.sensor != s.sensor {
@@ -776,6 +800,26 @@ impl<S: Service> Fusion<S> {
             }
             let reading = match &input {
                 Input::Reading(r) => *r,
+                Input::Blobs(_) => continue,
+                Input::Marg(m) if self.opto.get(ti).is_some_and(Option::is_some) => {
+                    let Some(Some((_, o))) = self.opto.get_mut(ti) else {
+                        continue;
+                    };
+                    match o.marg(sample_time(h), m) {
+                        Ok(r) => Reading {
+                            position: r.position,
+                            rotation: Some(r.rotation),
+                            contributors: r.contributors,
+                        },
+                        Err(why) => {
+                            let target = self.targets[ti].spec.name;
+                            self.devices.reject(idx, RejectReason::ImuSkipped, || {
+                                format!("target {target}: {why}")
+                            });
+                            continue;
+                        }
+                    }
+                }
                 // The target's own Madgwick filter, in t_sample order.
                 Input::Marg(m) => match self.targets[ti].marg_reading(sample_time(h), m) {
                     Ok(r) => r,
@@ -1090,6 +1134,9 @@ pub enum Input {
     /// A MARG IMU reading, for the target's orientation filter (its numbers
     /// are checked there, per valid part).
     Marg(Marg),
+    /// A blob camera frame, for opto-inertial targets (blobs are checked
+    /// there).
+    Blobs(trackbus_schema::Blobs),
 }
 
 /// Checks a raw sample arriving at fusion-clock `now`: `Ok(Some)` a usable
@@ -1186,7 +1233,8 @@ pub fn validate(
             rotation: Some(o.to_unit_quaternion().map_err(measurement)?),
             contributors: Contributors::ORIENTATION,
         },
-        Measurement::Blobs(_) | Measurement::Lighthouse(_) => {
+        Measurement::Blobs(b) => return Ok(Some(Input::Blobs(b))),
+        Measurement::Lighthouse(_) => {
             return Ok(None);
         }
     })))

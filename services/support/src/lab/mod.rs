@@ -19,11 +19,12 @@
 //! ```
 
 pub mod blob;
+pub mod bridge;
 pub mod fastrak;
 pub mod filter;
 pub mod lighthouse;
 pub mod marg;
-pub mod bridge;
+pub mod opto;
 pub mod outputs;
 pub mod sim;
 pub mod vrpn;
@@ -37,11 +38,12 @@ use toml::Spanned;
 use trackbus_schema::{BusName, Name, NameError};
 
 pub use blob::BlobOptions;
+pub use bridge::{BridgeRole, BridgeSection};
 pub use fastrak::FastrakOptions;
 pub use filter::{FilterOptions, InitialAlignment, MadgwickOptions};
 pub use lighthouse::LighthouseOptions;
 pub use marg::MargOptions;
-pub use bridge::{BridgeRole, BridgeSection};
+pub use opto::OpticalOptions;
 pub use outputs::{OutputsSection, UdpFormat, UdpOutOptions, VrpnLayout, VrpnServeOptions};
 pub use sim::{Offset, SimOptions, SimSensor, Trajectory};
 pub use vrpn::VrpnOptions;
@@ -506,6 +508,10 @@ pub struct TargetConfig {
     /// poses stay available on `<bus>/v1/pose/<target>/unfiltered`.
     #[serde(default)]
     pub filter: Option<FilterOptions>,
+    /// Opto-inertial fusion with an IR blob camera (seed 001; `device` is
+    /// then the MARG device).
+    #[serde(default)]
+    pub optical: Option<OpticalOptions>,
 }
 
 fn default_stale_periods() -> f64 {
@@ -1050,7 +1056,19 @@ impl Lab {
                 .madgwick
                 .iter()
                 .flat_map(MadgwickOptions::problems)
-                .chain(config.filter.iter().flat_map(FilterOptions::problems));
+                .chain(config.filter.iter().flat_map(FilterOptions::problems))
+                .chain(config.optical.iter().flat_map(OpticalOptions::problems))
+                .chain(config.optical.iter().filter_map(|o| {
+                    match devices.iter().find(|d| d.id.as_str() == o.camera) {
+                        None => Some(format!("optical.camera {:?} is not a device", o.camera)),
+                        Some(d) if d.config.kind() != DriverKind::Blob => Some(format!(
+                            "optical.camera {:?} is a {} device, not a blob camera",
+                            o.camera,
+                            d.config.kind().as_str()
+                        )),
+                        Some(_) => None,
+                    }
+                }));
             if let Some(message) = filter_problems.into_iter().next() {
                 return Err(invalid(
                     span,
