@@ -120,7 +120,13 @@ fn the_simulated_station_through_fusion_matches_the_truth() {
                 let Some(t) = truth.get(&(src.session, src.seq)) else {
                     continue;
                 };
-                assert_eq!(p.pose.contributors, Contributors::TRACKER_6DOF);
+                // A pose solved from sweeps: 6-DOF, and from a Lighthouse.
+                assert_eq!(
+                    p.pose.contributors,
+                    Contributors::TRACKER_6DOF | Contributors::LIGHTHOUSE,
+                    "contributors {}",
+                    Contributors(p.pose.contributors).describe()
+                );
                 let got = p.pose.isometry();
                 worst_m = worst_m.max((got.translation.vector - t.translation.vector).norm());
                 worst_rad = worst_rad.max(got.rotation.angle_to(&t.rotation));

@@ -121,6 +121,9 @@ pub struct Fusion<S: Service> {
     /// Per target with an `optical` table: its camera device's index and
     /// the opto-inertial state (seed 001).
     opto: Vec<Option<(usize, crate::opto::OptoFusion)>>,
+    /// Per device index: contributor bits its driver kind adds to every
+    /// reading (a `lighthouse` device's poses are [`Contributors::LIGHTHOUSE`]).
+    source_kinds: Vec<u32>,
     frames: Vec<Frames>,
     registration: RegistrationState,
     raw: Subscriber<S, RawSample, RawHeader>,
@@ -407,6 +410,14 @@ impl<S: Service> Fusion<S> {
                 Some((camera, crate::opto::OptoFusion::new(spec)?))
             })
             .collect();
+        let mut source_kinds = vec![0; devices.entries().len()];
+        for d in &lab.devices {
+            if let Some(i) = devices.index_of(&d.id)
+                && let Some(k) = source_kinds.get_mut(i)
+            {
+                *k = source_kind_contributors(*d.config.driver.get_ref());
+            }
+        }
         let limits = Limits::of(&lab.fusion);
         let registration =
             RegistrationState::open(settings.registration_path.clone(), limits.workspace_m);
@@ -420,6 +431,7 @@ impl<S: Service> Fusion<S> {
             frames: vec![Frames::identity(); n_targets],
             targets,
             opto,
+            source_kinds,
             registration,
             raw,
             raw_listener,
@@ -840,6 +852,8 @@ impl<S: Service> Fusion<S> {
                     }
                 },
             };
+            let mut reading = reading;
+            reading.contributors |= self.source_kinds.get(idx).copied().unwrap_or(0);
             match self.targets[ti].update(
                 &reading,
                 h,
@@ -1103,6 +1117,15 @@ impl<S: Service> Fusion<S> {
 
 /// Whether every number of `pose` is finite and its position inside the
 /// workspace.
+/// Contributor bits a device's driver kind adds to its readings: the pose
+/// a Lighthouse driver solves is a 6-DOF reading made from sweeps.
+fn source_kind_contributors(kind: trackbus_support::lab::DriverKind) -> u32 {
+    match kind {
+        trackbus_support::lab::DriverKind::Lighthouse => Contributors::LIGHTHOUSE,
+        _ => 0,
+    }
+}
+
 fn publishable(pose: &Pose, workspace_m: f64) -> bool {
     let numbers = pose
         .pos_m
