@@ -323,6 +323,9 @@ struct Summary {
 }
 
 const BEHIND_NANOS: u64 = 200_000_000;
+/// With --until: how far past it the file is read for samples of other
+/// devices recorded slightly out of order.
+const UNTIL_SLACK_NANOS: u64 = 1_000_000_000;
 /// With --asap: samples published before the replay lets the fusion
 /// service catch up for a millisecond.
 const ASAP_BATCH: u64 = 64;
@@ -452,6 +455,10 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     };
     // Recorded (device, session) → replayed session, per pass.
     let mut sessions_used: BTreeMap<Name, Vec<SessionMap>> = BTreeMap::new();
+    // The newest session given to each device in any pass: the status the
+    // fusion service publishes lags, so each pass's sessions must also be
+    // newer than the last pass's.
+    let mut latest_assigned: HashMap<Name, u64> = HashMap::new();
     let mut next_line = Instant::now() + Duration::from_secs(5);
     'passes: loop {
         // What the fusion service knows now: a session it saw (or a newer
@@ -460,7 +467,10 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             .map(|s| s.devices().iter().map(|d| (d.device, d.session)).collect())
             .unwrap_or_default();
         let mut assigned: HashMap<(Name, u64), (u64, u64)> = HashMap::new();
-        let mut latest_assigned: HashMap<Name, u64> = known.clone();
+        for (d, s) in known {
+            let l = latest_assigned.entry(d).or_insert(0);
+            *l = (*l).max(s);
+        }
         let mut tb: Option<Timebase> = None;
         let mut batch = 0u64;
         let mut reader = RecordingReader::open(&args.input)?;
@@ -483,8 +493,15 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             if h.t_publish_nanos < from {
                 continue;
             }
-            if until.is_some_and(|u| h.t_publish_nanos > u) {
-                break;
+            if let Some(u) = until
+                && h.t_publish_nanos > u
+            {
+                // Samples of several devices are slightly out of order in
+                // the file: one past the end does not end the others.
+                if h.t_publish_nanos > u.saturating_add(UNTIL_SLACK_NANOS) {
+                    break;
+                }
+                continue;
             }
             let Some(dev) = devices.get_mut(&h.device) else {
                 continue;
