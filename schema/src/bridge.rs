@@ -77,7 +77,7 @@ pub struct BridgedTarget {
 /// Snapshot of one bridge.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("trackbus::BridgeStatus/v1")]
+#[type_name("trackbus::BridgeStatus/v2")]
 pub struct BridgeStatus {
     /// When the snapshot was taken.
     pub t_nanos: u64,
@@ -116,12 +116,23 @@ pub struct BridgeStatus {
     pub peers: [PeerClock; MAX_BRIDGE_PEERS],
     /// Targets.
     pub targets: [BridgedTarget; MAX_BRIDGE_TARGETS],
+    /// Where poses were lost (importing): pose messages missing from a
+    /// peer's message sequence — dropped between the two bridges (zenoh or
+    /// the link).
+    pub lost_network: u64,
+    /// Poses that arrived but could not be put on this bus's pose stream
+    /// `<bus>/v1/poses` (no sample to loan).
+    pub lost_stream: u64,
+    /// Exporting: poses the local pose stream dropped before this bridge
+    /// read them (gaps in a target's pose sequence).
+    pub lost_local: u64,
 }
 
 const _: () = assert!(core::mem::size_of::<PeerClock>() == 88);
 const _: () = assert!(core::mem::size_of::<BridgedTarget>() == 72);
 const _: () = assert!(
-    core::mem::size_of::<BridgeStatus>() == 104 + 88 * MAX_BRIDGE_PEERS + 72 * MAX_BRIDGE_TARGETS
+    core::mem::size_of::<BridgeStatus>()
+        == 104 + 88 * MAX_BRIDGE_PEERS + 72 * MAX_BRIDGE_TARGETS + 24
 );
 
 impl BridgeStatus {
@@ -146,6 +157,9 @@ impl BridgeStatus {
             reserved: 0,
             peers: [PeerClock::default(); MAX_BRIDGE_PEERS],
             targets: [BridgedTarget::default(); MAX_BRIDGE_TARGETS],
+            lost_network: 0,
+            lost_stream: 0,
+            lost_local: 0,
         }
     }
 

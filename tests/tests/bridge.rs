@@ -215,6 +215,13 @@ fn a_renderer_on_bus_b_reads_fusion_on_bus_a_with_values_identical_and_stamps_co
         // offset ± half the least round trip (no drift on one machine); a
         // few µs for the wire's whole-nanosecond rounding.
         let status = bridge_status(&client_b, "host-b").unwrap();
+        // Reliable, blocking publishers: no poses message went missing
+        // between the bridges, and every pose found a sample on B's stream.
+        assert_eq!(
+            (status.lost_network, status.lost_stream),
+            (0, 0),
+            "poses lost on the network / on B's pose stream"
+        );
         let p = status
             .peers()
             .iter()

@@ -11,7 +11,13 @@
 //! Baselines, in the same run:
 //! - the local bus alone: the same poses read on A's own stream;
 //! - a plain zenoh pub/sub hop: two zenoh sessions in this process, the
-//!   same 504-byte messages, express (no batching), one subscriber thread.
+//!   same 504-byte messages, express (no batching), one subscriber thread,
+//!   with the bridge's congestion control (`Block`) and, to show what it
+//!   changes, zenoh's default for data (`Drop`).
+//!
+//! Loss is counted after the readers drained (no pose for 1 s, at most
+//! 15 s after the last send), so a late pose is not counted as lost; the
+//! bridges' own counters then say where any loss happened.
 //!
 //! Then 64 targets × 1 kHz (loss, CPU of each bridge), and 5 s idle (CPU).
 
@@ -26,7 +32,7 @@ use std::time::{Duration, Instant};
 
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
-use trackbus_schema::{BusName, Name, Pose, PoseHeader, PoseState, now_nanos};
+use trackbus_schema::{BridgeStatus, BusName, Name, Pose, PoseHeader, PoseState, now_nanos};
 use zenoh::Wait;
 
 const SECONDS: u64 = 10;
@@ -154,12 +160,16 @@ fn reader(
     })
 }
 
-fn zenoh_baseline() -> Histogram<u64> {
+/// The plain zenoh hop at 1 kHz for `SECONDS`: latency and messages
+/// delivered out of `SECONDS * 1000`.
+fn zenoh_baseline(cc: zenoh::qos::CongestionControl) -> (Histogram<u64>, u64) {
     let port = free_port();
     let ep = format!("tcp/127.0.0.1:{port}");
-    let a = zenoh::open(trackbus_bridge::run::zenoh_config(None, std::slice::from_ref(&ep), &[]).unwrap())
-        .wait()
-        .unwrap();
+    let a = zenoh::open(
+        trackbus_bridge::run::zenoh_config(None, std::slice::from_ref(&ep), &[]).unwrap(),
+    )
+    .wait()
+    .unwrap();
     let b = zenoh::open(trackbus_bridge::run::zenoh_config(None, &[], &[ep]).unwrap())
         .wait()
         .unwrap();
@@ -179,6 +189,12 @@ fn zenoh_baseline() -> Histogram<u64> {
                 let b = s.payload().to_bytes();
                 let mut t0 = [0u8; 8];
                 t0.copy_from_slice(&b[..8]);
+                let mut i = [0u8; 8];
+                i.copy_from_slice(&b[8..16]);
+                // The first 2 s warm up.
+                if u64::from_le_bytes(i) < 2000 {
+                    continue;
+                }
                 let _ = h2
                     .lock()
                     .unwrap()
@@ -189,27 +205,79 @@ fn zenoh_baseline() -> Histogram<u64> {
     let publisher = a
         .declare_publisher("bench/zenoh/pose")
         .express(true)
+        .congestion_control(cc)
         .wait()
         .unwrap();
     std::thread::sleep(Duration::from_secs(1));
     let mut msg = vec![0u8; 504];
     let start = now_nanos();
-    let mut warm = true;
     for i in 0..(SECONDS + 2) * 1000 {
         pace(start + i * 1_000_000);
-        if warm && i == 2000 {
-            hist.lock().unwrap().reset();
-            warm = false;
-        }
         msg[..8].copy_from_slice(&now_nanos().to_le_bytes());
+        msg[8..16].copy_from_slice(&i.to_le_bytes());
         publisher.put(msg.clone()).wait().unwrap();
     }
-    std::thread::sleep(Duration::from_millis(300));
+    let n = || hist.lock().unwrap().len();
+    drain(&n);
     stop.store(true, Ordering::Relaxed);
     th.join().unwrap();
     let _ = a.close().wait();
     let _ = b.close().wait();
-    hist.lock().unwrap().clone()
+    let h = hist.lock().unwrap().clone();
+    let len = h.len();
+    (h, len)
+}
+
+/// Waits until `count` stops growing for 1 s (at most 15 s).
+fn drain(count: &dyn Fn() -> u64) {
+    let end = Instant::now() + Duration::from_secs(15);
+    let mut last = count();
+    let mut since = Instant::now();
+    while Instant::now() < end && since.elapsed() < Duration::from_secs(1) {
+        std::thread::sleep(Duration::from_millis(50));
+        let c = count();
+        if c != last {
+            last = c;
+            since = Instant::now();
+        }
+    }
+}
+
+/// The newest status of bridge `host` on `bus`.
+fn bridge_status(node: &Node<ipc::Service>, bus: &BusName, host: &str) -> Option<BridgeStatus> {
+    let name = bus.bridge_status_service(&Name::new(host).unwrap()).ok()?;
+    let service = node
+        .service_builder(&ServiceName::new(name.as_str()).ok()?)
+        .publish_subscribe::<BridgeStatus>()
+        .open()
+        .ok()?;
+    let sub = service.subscriber_builder().create().ok()?;
+    let mut got = None;
+    for _ in 0..50 {
+        while let Ok(Some(s)) = sub.receive() {
+            got = Some(*s.payload());
+        }
+        if got.is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    got
+}
+
+fn counters(s: Option<BridgeStatus>) -> String {
+    s.map_or("no status".to_owned(), |s| {
+        format!(
+            "lost_network {}, lost_local {}, lost_stream {}, unsynced {}, refused {}, malformed {}, publish_errors {}",
+            s.lost_network,
+            s.lost_local,
+            s.lost_stream,
+            s.unsynced,
+            s.refused,
+            s.malformed,
+            s.publish_errors
+        )
+    })
 }
 
 fn main() {
@@ -305,6 +373,7 @@ fn main() {
         .map(|i| Name::new(&format!("t{i}")).unwrap())
         .collect();
     let mut seq = 0u64;
+    let got = got_b.clone();
     let mut run = |n_targets: usize, secs: u64, measure: bool| -> (u64, f64, f64, f64) {
         let start = now_nanos();
         let (ca, cb, wall) = (cpu_seconds(pa), cpu_seconds(pb), Instant::now());
@@ -325,7 +394,8 @@ fn main() {
             }
             notifier.notify().unwrap();
         }
-        std::thread::sleep(Duration::from_millis(500));
+        let g = got.clone();
+        drain(&move || g.load(Ordering::Relaxed));
         let w = wall.elapsed().as_secs_f64();
         (
             published,
@@ -365,9 +435,20 @@ fn main() {
     stop.store(true, Ordering::Relaxed);
     rb.join().unwrap();
     ra.join().unwrap();
+    let b = BusName::new(&bus_b).unwrap();
+    let node_b = NodeBuilder::new()
+        .config(&b.iceoryx_config())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let (status_a, status_b) = (
+        bridge_status(&node, &a, "bench-a"),
+        bridge_status(&node_b, &b, "bench-b"),
+    );
     drop(bridges);
 
-    let z = zenoh_baseline();
+    let (z, zn) = zenoh_baseline(zenoh::qos::CongestionControl::Block);
+    let (zd, zdn) = zenoh_baseline(zenoh::qos::CongestionControl::Drop);
 
     let added_p50 = lat_b.value_at_quantile(0.5) as f64 - lat_a.value_at_quantile(0.5) as f64;
     let added_p99 = lat_b.value_at_quantile(0.99) as f64 - lat_a.value_at_quantile(0.99) as f64;
@@ -380,7 +461,16 @@ fn main() {
         added_p50 / 1e3,
         added_p99 / 1e3
     );
-    println!("  plain zenoh pub/sub hop         {}", pct(&z));
+    println!(
+        "  plain zenoh hop, Block         {} delivered {zn}/{}",
+        pct(&z),
+        SECONDS * 1000
+    );
+    println!(
+        "  plain zenoh hop, Drop (default) {} delivered {zdn}/{}",
+        pct(&zd),
+        SECONDS * 1000
+    );
     println!(
         "  ratio bridge hop / zenoh hop: p50 {:.2}, p99 {:.2}",
         added_p50 / z.value_at_quantile(0.5) as f64,
@@ -407,12 +497,15 @@ fn main() {
         idle_a * 100.0,
         idle_b * 100.0
     );
+    println!("bridge A counters (whole run): {}", counters(status_a));
+    println!("bridge B counters (whole run): {}", counters(status_b));
     drop(notifier);
     drop(publisher);
     drop(event);
     drop(service);
     drop(node);
-    for bus in [&a, &BusName::new(&bus_b).unwrap()] {
+    drop(node_b);
+    for bus in [&a, &b] {
         trackbus_support::shutdown::remove_global_mgmt_if_idle(&bus.iceoryx_config());
     }
 }

@@ -143,6 +143,9 @@ struct State {
     publish_errors: u64,
     raw_in: u64,
     raw_out: u64,
+    lost_network: u64,
+    lost_stream: u64,
+    lost_local: u64,
     peers: HashMap<u32, Peer>,
     targets: Vec<BridgedTarget>,
 }
@@ -500,6 +503,9 @@ fn status_loop(ctx: &Arc<Ctx>) -> Result<(), BridgeError> {
             out.publish_errors = s.publish_errors;
             out.raw_in = s.raw_in;
             out.raw_out = s.raw_out;
+            out.lost_network = s.lost_network;
+            out.lost_stream = s.lost_stream;
+            out.lost_local = s.lost_local;
             out.pid = std::process::id();
             out.role = ctx.cfg.role.code();
             out.domain = ctx.domain;
@@ -541,6 +547,9 @@ fn status_loop(ctx: &Arc<Ctx>) -> Result<(), BridgeError> {
                 malformed = snapshot.malformed,
                 refused = snapshot.refused,
                 unsynced = snapshot.unsynced,
+                lost_network = snapshot.lost_network,
+                lost_stream = snapshot.lost_stream,
+                lost_local = snapshot.lost_local,
                 peers = p.len(),
                 offset_us = p.first().map_or(0.0, |p| p.offset_nanos as f64 / 1e3),
                 uncertainty_us = p.first().map_or(0.0, |p| p.uncertainty_nanos as f64 / 1e3),
@@ -552,7 +561,14 @@ fn status_loop(ctx: &Arc<Ctx>) -> Result<(), BridgeError> {
 }
 
 /// A zenoh publisher per key, made on first use; express (no batching):
-/// latency over throughput.
+/// latency over throughput. Congestion control is `Block`: zenoh's default
+/// for data (`Drop`) discards a message whenever its transmission queue
+/// stays full for longer than `wait_before_drop` (1 ms) — on a busy machine
+/// a descheduled I/O thread is enough, and that was the bridge's whole
+/// loss. Blocking only holds up this sender thread (the local pose stream
+/// buffers meanwhile); a link that stays blocked is closed by zenoh after
+/// `wait_before_close` (5 s) and the poses go stale on the far side, as
+/// they must.
 struct Publishers {
     session: zenoh::Session,
     by_key: HashMap<String, zenoh::pubsub::Publisher<'static>>,
@@ -565,6 +581,7 @@ impl Publishers {
                 .session
                 .declare_publisher(key.clone())
                 .express(true)
+                .congestion_control(zenoh::qos::CongestionControl::Block)
                 .wait()
             {
                 Ok(p) => {
@@ -599,6 +616,12 @@ fn poses_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> 
     let mut said = false;
     let mut buf = Vec::with_capacity(wire::HEADER_BYTES + wire::Kind::Pose.body_bytes());
     let mut next_status = now_nanos();
+    // Numbered poses messages (from 1, skipping 0 on wrap): the importing
+    // bridge counts the gaps as lost on the network.
+    let mut msg_seq = 0u32;
+    // Per target (fusion session, newest seq): gaps are poses the local
+    // stream dropped before this bridge read them.
+    let mut last_seq: HashMap<Name, (u64, u64)> = HashMap::new();
     while !ctx.shutdown.requested() {
         let now = now_nanos();
         if stream.is_none() {
@@ -640,12 +663,13 @@ fn poses_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> 
         let mut r = first;
         let key = ctx.key(&format!("pose/{}", ctx.cfg.host));
         wire::start_poses(&mut buf, &ctx.header(Kind::Pose));
-        let flush = |buf: &mut Vec<u8>, out: &mut Publishers| {
+        let mut flush = |buf: &mut Vec<u8>, out: &mut Publishers| {
             let n = wire::batch_len(buf) as u64;
             if n == 0 {
                 return;
             }
-            wire::finish_poses(buf, ctx.wire_now());
+            msg_seq = msg_seq.wrapping_add(1).max(1);
+            wire::finish_poses(buf, ctx.wire_now(), msg_seq);
             let ok = out.put(key.clone(), buf);
             let mut s = ctx.state();
             if ok {
@@ -659,6 +683,13 @@ fn poses_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> 
             let t = p.pose.target;
             if ctx.wants_target(&t) {
                 let mut h = p.header;
+                let prev = last_seq.insert(t, (h.fusion_session, h.seq));
+                if let Some((session, seq)) = prev
+                    && session == h.fusion_session
+                    && h.seq > seq.saturating_add(1)
+                {
+                    ctx.state().lost_local += h.seq - seq - 1;
+                }
                 for s in [
                     &mut h.t_sample_nanos,
                     &mut h.t_read_nanos,
@@ -955,6 +986,8 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
     let mut next_retry = 0u64;
     let mut next_connect = 0u64;
     let prefix = ctx.key("pose/");
+    // Per sending bridge (domain, session): the newest message sequence.
+    let mut msg_seqs: HashMap<(u32, u64), u32> = HashMap::new();
     // Targets named in the config are claimed at once, so renderers find
     // them before the first pose.
     if let Some(list) = ctx.cfg.targets.clone() {
@@ -1011,6 +1044,19 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
         if h.domain == ctx.domain || key.strip_prefix(prefix.as_str()).is_none() {
             ctx.state().refused += 1;
             continue;
+        }
+        let seq = wire::poses_seq(body);
+        if seq != 0 {
+            if msg_seqs.len() > 4 * MAX_BRIDGE_PEERS {
+                // Old sessions of restarted peers: forget them.
+                msg_seqs.clear();
+            }
+            let prev = msg_seqs.insert((h.domain, h.session), seq).unwrap_or(0);
+            let gap = wire::seq_gap(prev, seq);
+            if gap > 0 {
+                ctx.state().lost_network += gap;
+                tracing::debug!(gap, "poses messages lost on the network");
+            }
         }
         for (ph, pose) in wire::poses_body(body) {
             import_one(
@@ -1122,9 +1168,15 @@ fn import_one(
         };
         ok &= out.notifier.notify().is_ok();
         if let Some(so) = stream.as_mut() {
-            if let Ok(mut s) = so.publisher.loan_uninit() {
-                *s.user_header_mut() = ph;
-                let _ = s.write_payload(pose).send();
+            let sent = match so.publisher.loan_uninit() {
+                Ok(mut s) => {
+                    *s.user_header_mut() = ph;
+                    s.write_payload(pose).send().is_ok()
+                }
+                Err(_) => false,
+            };
+            if !sent {
+                ctx.state().lost_stream += 1;
             }
             if let Some(n) = &so.notifier {
                 let _ = n.notify();

@@ -11,7 +11,7 @@
 //!
 //! | kind | body |
 //! |---|---|
-//! | poses | `count: u32`, reserved `u32`, then `count` × ([`PoseHeader`] + [`Pose`]), 1 ≤ count ≤ [`MAX_BATCH`] |
+//! | poses | `count: u32`, message sequence `u32` (per sender session, from 1, wrapping past 0; 0 = not numbered), then `count` × ([`PoseHeader`] + [`Pose`]), 1 ≤ count ≤ [`MAX_BATCH`] |
 //! | raw | [`RawHeader`] + [`RawSample`] |
 //! | status | [`BusStatus`] |
 //! | clock request | `t1` |
@@ -260,11 +260,12 @@ pub fn batch_len(out: &[u8]) -> usize {
     out.len().saturating_sub(HEADER_BYTES + 8) / POSE_RECORD_BYTES
 }
 
-/// Writes the count of the message begun by [`start_poses`] and stamps its
-/// send time.
-pub fn finish_poses(out: &mut [u8], t_send_nanos: u64) {
+/// Writes the count and message sequence `msg_seq` of the message begun by
+/// [`start_poses`] and stamps its send time.
+pub fn finish_poses(out: &mut [u8], t_send_nanos: u64, msg_seq: u32) {
     let n = batch_len(out) as u32;
     out[HEADER_BYTES..HEADER_BYTES + 4].copy_from_slice(&n.to_le_bytes());
+    out[HEADER_BYTES + 4..HEADER_BYTES + 8].copy_from_slice(&msg_seq.to_le_bytes());
     out[24..32].copy_from_slice(&t_send_nanos.to_le_bytes());
 }
 
@@ -282,7 +283,7 @@ pub unsafe fn encode_pose(
     start_poses(out, h);
     // SAFETY: the caller's guarantee.
     unsafe { push_pose(out, header, pose) };
-    finish_poses(out, h.t_send_nanos);
+    finish_poses(out, h.t_send_nanos, 0);
 }
 
 /// Encodes a raw-sample message into `out`.
@@ -331,6 +332,29 @@ pub fn poses_body(body: &[u8]) -> impl Iterator<Item = (PoseHeader, Pose)> + '_ 
         .unwrap_or(&[])
         .chunks_exact(POSE_RECORD_BYTES)
         .map(|r| (get_pod(r), get_pod(&r[size_of::<PoseHeader>()..])))
+}
+
+/// The message sequence of a poses message body (0: the sender does not
+/// number its messages).
+pub fn poses_seq(body: &[u8]) -> u32 {
+    body.get(4..8)
+        .map_or(0, |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+}
+
+/// Poses messages missing between the previous sequence `prev` and `seq`
+/// of one sender session (0 when in order, a repeat, or not numbered).
+pub fn seq_gap(prev: u32, seq: u32) -> u64 {
+    if prev == 0 || seq == 0 {
+        return 0;
+    }
+    // Sequences skip 0 when they wrap.
+    let d = seq.wrapping_sub(prev);
+    let d = if seq < prev { d.wrapping_sub(1) } else { d };
+    if d == 0 || d > u32::MAX / 2 {
+        0
+    } else {
+        u64::from(d - 1)
+    }
 }
 
 /// The sample in a raw message body.
@@ -386,6 +410,19 @@ mod tests {
     }
 
     #[test]
+    fn sequence_gaps_count_missing_messages_across_the_wrap() {
+        assert_eq!(seq_gap(5, 6), 0);
+        assert_eq!(seq_gap(5, 8), 2);
+        assert_eq!(seq_gap(u32::MAX, 1), 0);
+        assert_eq!(seq_gap(u32::MAX - 1, 2), 2);
+        // A repeat, an older message and unnumbered senders are no loss.
+        assert_eq!(seq_gap(8, 8), 0);
+        assert_eq!(seq_gap(8, 5), 0);
+        assert_eq!(seq_gap(0, 9), 0);
+        assert_eq!(seq_gap(9, 0), 0);
+    }
+
+    #[test]
     fn a_batch_round_trips_and_a_bad_count_is_malformed() {
         let mut out = Vec::new();
         start_poses(&mut out, &header(Kind::Pose));
@@ -405,7 +442,8 @@ mod tests {
         for (h, p) in &poses {
             unsafe { push_pose(&mut out, h, p) };
         }
-        finish_poses(&mut out, 99);
+        finish_poses(&mut out, 99, 7);
+        assert_eq!(poses_seq(&out[HEADER_BYTES..]), 7);
         let (h, body) = decode(&out).unwrap();
         assert_eq!(h.t_send_nanos, 99);
         assert_eq!(poses_body(body).collect::<Vec<_>>(), poses);

@@ -324,6 +324,9 @@ fn bridge_json(b: &BridgeStatus) -> serde_json::Value {
         "refused": b.refused,
         "unsynced": b.unsynced,
         "publish_errors": b.publish_errors,
+        "lost_network": b.lost_network,
+        "lost_stream": b.lost_stream,
+        "lost_local": b.lost_local,
         "raw_in": b.raw_in,
         "raw_out": b.raw_out,
         "peers": b.peers().iter().map(|p| serde_json::json!({
@@ -363,6 +366,13 @@ fn print_bridges(list: &[BridgeStatus]) {
             b.raw_in,
             b.raw_out
         );
+        let lost = b.lost_network + b.lost_stream + b.lost_local + b.publish_errors;
+        if lost > 0 {
+            println!(
+                "  lost: {} pose messages on the network, {} poses before export (local stream), {} not put on the pose stream, {} publish errors",
+                b.lost_network, b.lost_local, b.lost_stream, b.publish_errors
+            );
+        }
         for p in b.peers() {
             let age = now.saturating_sub(p.t_last_nanos) as f64 / 1e9;
             if p.synced == 0 {
