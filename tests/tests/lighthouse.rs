@@ -333,3 +333,70 @@ fn two_of_three_photodiodes_covered_gives_the_clear_status() {
     stop_all(&mut [&mut driver, &mut fusion]);
     bus.assert_clean();
 }
+
+/// `trackbus up` with a lab holding a simulated Lighthouse device launches
+/// trackbus-lighthouse next to the fusion service; fused poses of its
+/// target arrive, made from sweeps; a SIGTERM stops it all.
+#[test]
+fn up_runs_a_simulated_lighthouse_device_from_the_lab() {
+    let bus = TestBus::new("lh-up");
+    registration(&bus);
+    let lab = bus.write(
+        "lab.toml",
+        &lab(
+            "source = \"sim\"",
+            "{ trajectory = \"circle\", center_m = [0.0, 0.0, 0.5], radius_m = 0.1, period_s = 4 }",
+            "",
+        ),
+    );
+    let mut up = bus.spawn(
+        "trackbus",
+        &["up", "--no-ui", "--bus", &bus.name, lab.to_str().unwrap()],
+    );
+    let client = bus.client();
+    let mut stream = wait_for(Duration::from_secs(30), "the pose stream", || {
+        assert!(up.running(), "trackbus up stopped: {}", up.stderr());
+        client.pose_stream().ok()
+    });
+    let mut poses = 0;
+    wait_for(Duration::from_secs(40), "20 fused lighthouse poses", || {
+        assert!(up.running(), "trackbus up stopped: {}", up.stderr());
+        while let Some(p) = stream.try_next() {
+            if p.pose.state() == PoseState::Ok && p.header.sources[0].device.as_str() == "lh" {
+                assert_eq!(
+                    p.pose.contributors,
+                    Contributors::TRACKER_6DOF | Contributors::LIGHTHOUSE
+                );
+                assert!(p.pose.pos_m.iter().all(|v| v.is_finite()));
+                poses += 1;
+            }
+        }
+        (poses >= 20).then_some(())
+    });
+    // The device's driver is a process `up` started (not this test).
+    let status = client
+        .status()
+        .unwrap()
+        .latest(Duration::from_secs(5))
+        .expect("a bus status");
+    let d = status
+        .devices()
+        .iter()
+        .find(|d| d.device.as_str() == "lh")
+        .expect("lh in the status");
+    assert!(d.driver_pid > 0 && d.driver_pid != std::process::id());
+    let driver = d.driver_pid;
+    drop(stream);
+    drop(client);
+    let (st, in_time) = up.terminate(Duration::from_secs(15));
+    assert!(
+        in_time && st.is_some_and(|s| s.success()),
+        "{}",
+        up.stderr()
+    );
+    assert!(
+        !trackbus_tests::pid_alive(driver),
+        "trackbus-lighthouse (pid {driver}) survived trackbus up"
+    );
+    bus.assert_clean();
+}
