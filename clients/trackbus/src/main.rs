@@ -6,6 +6,7 @@ mod runtime;
 mod screen;
 mod stats;
 mod supervisor;
+mod tui;
 
 use std::process::ExitCode;
 

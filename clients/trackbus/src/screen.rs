@@ -40,12 +40,47 @@ fn wait_name(code: u32) -> &'static str {
 /// A text table whose columns that read `-` in every row are left out (a
 /// one-shot `status` has no pose stream: its latency columns would be
 /// dashes only).
-struct Table {
+pub(crate) struct Table {
     headers: Vec<(&'static str, bool)>,
     rows: Vec<Vec<String>>,
 }
 
+/// A [`Table`]'s columns that are not dashes only: header, right-aligned,
+/// width; and the rows' cells of those columns.
+pub(crate) struct Visible {
+    pub columns: Vec<(&'static str, bool, usize)>,
+    pub rows: Vec<Vec<String>>,
+}
+
 impl Table {
+    /// The columns kept (not `-` in every row) with their widths, and the
+    /// rows' cells of those columns.
+    pub(crate) fn visible(&self) -> Visible {
+        let n = self.headers.len();
+        let keep: Vec<usize> = (0..n)
+            .filter(|&c| self.rows.is_empty() || self.rows.iter().any(|r| r[c] != "-"))
+            .collect();
+        let columns = keep
+            .iter()
+            .map(|&c| {
+                let w = self
+                    .rows
+                    .iter()
+                    .map(|r| r[c].chars().count())
+                    .chain([self.headers[c].0.len()])
+                    .max()
+                    .unwrap_or(0);
+                (self.headers[c].0, self.headers[c].1, w)
+            })
+            .collect();
+        let rows = self
+            .rows
+            .iter()
+            .map(|r| keep.iter().map(|&c| r[c].clone()).collect())
+            .collect();
+        Visible { columns, rows }
+    }
+
     /// Columns: name and right-aligned.
     fn new(headers: &[(&'static str, bool)]) -> Self {
         Self {
@@ -136,6 +171,21 @@ pub fn render_status(
         fmt_nanos(now.saturating_sub(s.t_nanos)),
     );
     let _ = writeln!(out);
+    devices_table(s, procs).render(&mut out);
+    let _ = writeln!(out);
+    targets_table(s, windows).render(&mut out);
+    let notes = status_notes(s);
+    if !notes.is_empty() {
+        let _ = writeln!(out);
+        for n in notes {
+            let _ = writeln!(out, "! {n}");
+        }
+    }
+    out
+}
+
+/// The device table of a status snapshot.
+pub(crate) fn devices_table(s: &BusStatus, procs: &[ProcRow]) -> Table {
     let mut devices = Table::new(&[
         ("DEVICE", false),
         ("DRIVER", false),
@@ -186,8 +236,15 @@ pub fn render_status(
             },
         ]);
     }
-    devices.render(&mut out);
-    let _ = writeln!(out);
+    devices
+}
+
+/// The target table of a status snapshot, with pose latency when a stream
+/// reader is running.
+pub(crate) fn targets_table(
+    s: &BusStatus,
+    windows: Option<&BTreeMap<String, TargetWindow>>,
+) -> Table {
     let mut targets = Table::new(&[
         ("TARGET", false),
         ("STATE", false),
@@ -255,15 +312,7 @@ pub fn render_status(
             fus,
         ]);
     }
-    targets.render(&mut out);
-    let notes = status_notes(s);
-    if !notes.is_empty() {
-        let _ = writeln!(out);
-        for n in notes {
-            let _ = writeln!(out, "! {n}");
-        }
-    }
-    out
+    targets
 }
 
 /// The tracking systems with no registration and the targets that publish
@@ -329,40 +378,6 @@ pub fn status_notes(s: &BusStatus) -> Vec<String> {
         ));
     }
     notes
-}
-
-/// The process table of `up`: only rows worth a look (not running, restarted, warning).
-pub fn render_procs(procs: &[ProcRow]) -> String {
-    let mut out = String::new();
-    for p in procs {
-        let noteworthy = p.pid.is_none() || p.restarts > 0 || p.problem.is_some();
-        if !noteworthy {
-            continue;
-        }
-        let _ = write!(
-            out,
-            "  {:<16} {:<8} {}{}",
-            p.key,
-            p.kind,
-            p.state,
-            if p.restarts > 0 {
-                format!(", {} restarts", p.restarts)
-            } else {
-                String::new()
-            }
-        );
-        let _ = writeln!(out);
-        if let Some(problem) = &p.problem {
-            // In full: the reason a driver cannot connect is often long.
-            let options = textwrap::Options::new(100)
-                .initial_indent("    ")
-                .subsequent_indent("      ");
-            for l in textwrap::wrap(&format!("last: {problem}"), options) {
-                let _ = writeln!(out, "{l}");
-            }
-        }
-    }
-    out
 }
 
 /// `1 device`, `3 devices`.
@@ -488,24 +503,5 @@ mod tests {
             screen.contains("POSITION") && screen.contains("+0.100 +0.200 +0.300"),
             "{screen}"
         );
-    }
-
-    #[test]
-    fn a_process_problem_is_shown_in_full() {
-        let long = format!(
-            "cannot connect: {}",
-            "the tracker name is wrong ".repeat(10)
-        );
-        let rows = [ProcRow {
-            key: "vrpn".into(),
-            kind: "vrpn".into(),
-            state: "running".into(),
-            pid: Some(1),
-            restarts: 0,
-            problem: Some(format!("WARN {long} END")),
-        }];
-        let out = render_procs(&rows);
-        assert!(out.contains("END"), "{out}");
-        assert!(out.lines().all(|l| l.chars().count() <= 100), "{out}");
     }
 }

@@ -17,7 +17,7 @@ use trackbus_support::{BusArgs, Shutdown, shutdown};
 use crate::monitor::spawn_stream_reader;
 use crate::runtime;
 use crate::screen::plural;
-use crate::screen::{ProcRow, render_procs, render_status};
+use crate::screen::{ProcRow, render_status};
 use crate::supervisor::{Proc, ProcSpec, ProcState, find_binary, find_command};
 
 /// Run a lab: the fusion service and one driver process per device.
@@ -287,6 +287,13 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
             .with_context(|| format!("cannot start {}", p.spec.program.display()))?;
     }
     let ui = !args.no_ui && std::io::stdout().is_terminal();
+    // The TUI takes the terminal (raw mode, alternate screen) until it is
+    // dropped below, or a panic gives it back.
+    let mut screen = if ui {
+        Some(crate::tui::Screen::enter().context("cannot take over the terminal")?)
+    } else {
+        None
+    };
     let stop = Arc::new(AtomicBool::new(false));
     // Woken per pose only for a screen someone watches (issue 13).
     let (windows, reader) = spawn_stream_reader(
@@ -319,6 +326,9 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
         );
     }
     while !shutdown.requested() && args.run_for.is_none_or(|d| started.elapsed() < d) {
+        if screen.as_mut().is_some_and(|s| s.quit_requested()) {
+            break;
+        }
         let policy = running.lab.restart.clone();
         for p in &mut running.procs {
             if let Some(msg) = p.poll(&policy, false) {
@@ -368,38 +378,26 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
         if Instant::now() >= next_draw {
             let rows = proc_rows(&running.procs);
             let snapshot = windows.lock().ok().map(|w| w.clone());
-            let body = render_status(status.as_deref(), &rows, snapshot.as_ref());
-            if ui {
+            if let Some(screen) = screen.as_mut() {
                 next_draw = Instant::now() + Duration::from_millis(500);
-                // Drawn only on a terminal (`ui`); crossterm's codes for
-                // "home, clear".
-                let mut screen = format!(
-                    "{}{}",
-                    crossterm::cursor::MoveTo(0, 0),
-                    crossterm::terminal::Clear(crossterm::terminal::ClearType::All)
-                );
-                screen.push_str(&format!(
-                    "trackbus up — lab {} on bus {}   up {}s   (Ctrl-C stops everything)\n\n",
-                    running.lab.lab.name.as_deref().unwrap_or("?"),
-                    running.bus,
-                    started.elapsed().as_secs()
-                ));
-                screen.push_str(&body);
-                let procs = render_procs(&rows);
-                if !procs.is_empty() {
-                    screen.push_str("\nprocesses:\n");
-                    screen.push_str(&procs);
+                let events: Vec<String> = running.messages.iter().cloned().collect();
+                let log_dir = running.log_dir.display().to_string();
+                let view = crate::tui::UpView {
+                    lab: running.lab.lab.name.as_deref().unwrap_or("?"),
+                    bus: &running.bus,
+                    uptime: started.elapsed(),
+                    status: status.as_deref(),
+                    procs: &rows,
+                    windows: snapshot.as_ref(),
+                    events: &events,
+                    log_dir: &log_dir,
+                };
+                if let Err(e) = screen.draw(&view) {
+                    tracing::warn!("cannot draw the screen: {e}");
                 }
-                if !running.messages.is_empty() {
-                    screen.push_str("\nevents:\n");
-                    for m in &running.messages {
-                        screen.push_str(&format!("  {m}\n"));
-                    }
-                }
-                screen.push_str(&format!("\nlogs: {}\n", running.log_dir.display()));
-                trackbus_support::out!("{screen}");
             } else {
                 next_draw = Instant::now() + Duration::from_secs(5);
+                let body = render_status(status.as_deref(), &rows, snapshot.as_ref());
                 trackbus_support::outln!("{body}");
             }
             let _ = std::io::Write::flush(&mut std::io::stdout());
@@ -408,6 +406,8 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
     }
 
     stop.store(true, Ordering::Relaxed);
+    // Give the terminal back before the stopping lines.
+    drop(screen);
     trackbus_support::outln!("trackbus up: stopping");
     let timeout = Duration::from_millis(running.lab.restart.stop_timeout_ms);
     // Drivers first, then the fusion service, so readers see stale targets
