@@ -286,14 +286,21 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
         p.start()
             .with_context(|| format!("cannot start {}", p.spec.program.display()))?;
     }
-    let ui = !args.no_ui && std::io::stdout().is_terminal();
     // The TUI takes the terminal (raw mode, alternate screen) until it is
-    // dropped below, or a panic gives it back.
-    let mut screen = if ui {
-        Some(crate::tui::Screen::enter().context("cannot take over the terminal")?)
+    // dropped below, or a panic gives it back. A terminal that cannot be
+    // taken over gets the plain output (the processes are already running).
+    let mut screen = if !args.no_ui && std::io::stdout().is_terminal() {
+        match crate::tui::Screen::enter() {
+            Ok(s) => Some(s),
+            Err(e) => {
+                tracing::warn!("cannot draw the live screen, printing plain status: {e}");
+                None
+            }
+        }
     } else {
         None
     };
+    let ui = screen.is_some();
     let stop = Arc::new(AtomicBool::new(false));
     // Woken per pose only for a screen someone watches (issue 13).
     let (windows, reader) = spawn_stream_reader(
