@@ -40,8 +40,9 @@ pub mod slot;
 pub mod status;
 
 pub use bridge::{
-    BRIDGE_ROLE_RENDER, BRIDGE_ROLE_TRACKING, BRIDGED_EXPORTING, BRIDGED_IMPORTING, BRIDGED_REFUSED,
-    BRIDGED_WAITING, BridgeStatus, BridgedTarget, MAX_BRIDGE_PEERS, MAX_BRIDGE_TARGETS, PeerClock,
+    BRIDGE_ROLE_RENDER, BRIDGE_ROLE_TRACKING, BRIDGED_EXPORTING, BRIDGED_IMPORTING,
+    BRIDGED_REFUSED, BRIDGED_WAITING, BridgeStatus, BridgedTarget, MAX_BRIDGE_PEERS,
+    MAX_BRIDGE_TARGETS, PeerClock,
 };
 pub use bus::{BUS_ENV, BusName, DEFAULT_BUS, LAYOUT_VERSION};
 pub use clock::{ClockDomain, elapsed_nanos, now_nanos};

@@ -112,8 +112,10 @@ impl PoseHeader {
     /// The network hop: origin bridge out → this host's bridge in, ns
     /// (this host's clock); `None` unless bridged.
     pub fn hop_nanos(&self) -> Option<u64> {
-        self.is_bridged()
-            .then(|| self.t_bridge_in_nanos.saturating_sub(self.t_bridge_out_nanos))
+        self.is_bridged().then(|| {
+            self.t_bridge_in_nanos
+                .saturating_sub(self.t_bridge_out_nanos)
+        })
     }
 }
 

@@ -11,7 +11,6 @@
 use std::collections::HashMap;
 use std::time::Duration;
 
-use iceoryx2::prelude::*;
 use nalgebra::{Similarity3, UnitQuaternion};
 use trackbus_registration::{Registration, SystemRegistration};
 use trackbus_schema::{Contributors, Name, Pose, PoseHeader, PoseState};

@@ -25,9 +25,9 @@ use crate::stats::parse_duration;
 
 /// Record everything on a bus into an MCAP file.
 ///
-/// Writes every raw sample (/raw/<device>), the ground truth of simulated
-/// devices (/truth/<device>), every pose (/pose/<target>), the bus status
-/// (/status), renderers' frame reports (/frames/<renderer>), and the lab
+/// Writes every raw sample (/raw/DEVICE), the ground truth of simulated
+/// devices (/truth/DEVICE), every pose (/pose/TARGET), the bus status
+/// (/status), renderers' frame reports (/frames/RENDERER), and the lab
 /// and registration files in force (attachments lab.toml and
 /// registration.toml; a registration reloaded while recording is attached
 /// again). Messages are JSON with a JSON Schema per channel: Foxglove and
