@@ -721,7 +721,7 @@ fn poses_out(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> 
 /// Checks a pose that arrived from a peer (before its stamps are
 /// converted): `Err` with why it is refused.
 pub fn check_pose(h: &PoseHeader, p: &Pose) -> Result<(), &'static str> {
-    if p.target.as_str().is_empty() {
+    if !p.target.is_valid() {
         return Err("target name invalid");
     }
     let finite = p
@@ -758,10 +758,7 @@ pub fn check_pose(h: &PoseHeader, p: &Pose) -> Result<(), &'static str> {
     {
         return Err("header not of a fusion service");
     }
-    if h.used_sources()
-        .iter()
-        .any(|s| s.device.as_str().is_empty())
-    {
+    if h.used_sources().iter().any(|s| !s.device.is_valid()) {
         return Err("a source names no valid device");
     }
     Ok(())
@@ -1458,4 +1455,39 @@ pub fn describe_peer(p: &PeerClock) -> String {
 /// The bus status a tracking host sent, for tests and tools.
 pub fn status_body(body: &[u8]) -> BusStatus {
     wire::get_pod(body)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn good() -> (PoseHeader, Pose) {
+        let h = PoseHeader {
+            fusion_session: 7,
+            t_sample_nanos: 1_000,
+            ..PoseHeader::default()
+        };
+        let p = Pose {
+            quality: 1.0,
+            state: PoseState::Ok as u32,
+            ..Pose::empty(Name::new("head").expect("valid name"))
+        };
+        (h, p)
+    }
+
+    #[test]
+    fn a_look_alike_target_name_from_the_network_is_refused() {
+        let (h, p) = good();
+        assert_eq!(check_pose(&h, &p), Ok(()));
+        // Prints as "head" but carries bytes after its terminator: it would
+        // compare unequal to the real "head" and fill the target table.
+        let mut bytes = *p.target.raw_bytes();
+        bytes[10] = b'x';
+        let look_alike = Pose {
+            target: Name::from_raw_bytes(bytes),
+            ..p
+        };
+        assert_eq!(look_alike.target.as_str(), "head");
+        assert_eq!(check_pose(&h, &look_alike), Err("target name invalid"));
+    }
 }

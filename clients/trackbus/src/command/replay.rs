@@ -374,8 +374,12 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         );
     }
     let t0 = found.start.unwrap_or(first_publish).min(first_publish);
-    let from = t0 + args.from.map(|d| d.as_nanos() as u64).unwrap_or(0);
-    let until = args.until.map(|d| t0 + d.as_nanos() as u64);
+    // A window beyond the u64 nanosecond range (585 years) saturates: it
+    // is past the end of any recording and refused as such below.
+    let after_start =
+        |d: std::time::Duration| t0.saturating_add(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX));
+    let from = args.from.map(after_start).unwrap_or(t0);
+    let until = args.until.map(after_start);
     if until.is_some_and(|u| u < from) {
         anyhow::bail!("--until is before --from");
     }
