@@ -294,7 +294,7 @@ impl OptoFusion {
             if t > t_imu {
                 // Not covered yet; drop it only if it waited too long (a
                 // frame stamped far in the IMU's future).
-                if t - t_imu > self.spec.max_wait_nanos.saturating_mul(64) {
+                if t - t_imu > self.spec.max_wait_nanos {
                     self.pending.pop_front();
                     self.counters.frames_unaligned += 1;
                     continue;
@@ -583,5 +583,22 @@ mod tests {
         f.frame(2, &b);
         assert_eq!(f.counters().frames_bad, 2);
         assert_eq!(f.mode_at(3), OptoMode::OrientationOnly);
+    }
+
+    #[test]
+    fn a_frame_far_ahead_of_the_imu_is_dropped_after_the_documented_wait() {
+        let mut f = OptoFusion::new(spec()).unwrap();
+        let mut imu = ImuModel::new(ImuModelConfig::ideal());
+        for k in 0..=200 {
+            let t = 10.0 + f64::from(k) / 200.0;
+            f.marg(ns(t), &marg_at(&mut imu, t)).unwrap();
+        }
+        // The newest IMU sample is at 11.0 s: a frame stamped 200 ms ahead
+        // (spec: max_wait 50 ms) is dropped as unaligned, not kept waiting.
+        f.frame(ns(11.2), &blobs_at(11.2, false));
+        assert_eq!(f.counters().frames_unaligned, 1);
+        // One 30 ms ahead waits for the IMU to catch up.
+        f.frame(ns(11.03), &blobs_at(11.03, false));
+        assert_eq!(f.counters().frames_unaligned, 1);
     }
 }
