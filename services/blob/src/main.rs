@@ -5,7 +5,6 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::ipc;
 use trackbus_blob::driver::{FrameProcessor, Outcome, device_status, lost_reason};
 use trackbus_blob::frame::GrayFrame;
@@ -141,7 +140,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
     )
     .with_context(|| format!("cannot publish on bus {}", setup.bus))?;
     let truth = if is_sim {
-        Some(open_truth(&node, &setup)?)
+        Some(trackbus_support::publish::open_truth(
+            &node,
+            &setup.bus,
+            &setup.device_id,
+        )?)
     } else {
         None
     };
@@ -248,35 +251,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-type TruthPublisher = Publisher<ipc::Service, RawSample, RawHeader>;
-
-/// The ground-truth service, as the simulated tracker opens it.
-fn open_truth(
-    node: &iceoryx2::node::Node<ipc::Service>,
-    setup: &trackbus_support::DriverSetup,
-) -> anyhow::Result<TruthPublisher> {
-    let name = setup.bus.truth_service(&setup.device_id)?;
-    let service = node
-        .service_builder(&name)
-        .publish_subscribe::<RawSample>()
-        .user_header::<RawHeader>()
-        .max_publishers(2)
-        .max_subscribers(8)
-        .subscriber_max_buffer_size(1024)
-        .history_size(0)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "cannot open {name}: {}",
-                trackbus_schema::explain::pubsub_open_or_create(e)
-            )
-        })?;
-    service
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("cannot publish ground truth on {name}: {e:?}"))
-}
+type TruthPublisher = trackbus_support::publish::TruthPublisher<ipc::Service>;
 
 /// Two truth samples per frame, with the frame's sample time (match them
 /// by `t_sample_nanos`) and the sequence number its sample has (a refused

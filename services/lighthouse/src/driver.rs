@@ -5,7 +5,6 @@
 
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::ipc;
 use nalgebra::Isometry3;
 use trackbus_schema::{
@@ -24,7 +23,7 @@ use crate::status;
 pub const MAX_RANGE_M: f64 = 20.0;
 
 /// Ground truth publisher (`<bus>/v1/truth/<device>`), simulated station only.
-pub type TruthPublisher = Publisher<ipc::Service, RawSample, RawHeader>;
+pub type TruthPublisher = trackbus_support::publish::TruthPublisher<ipc::Service>;
 
 /// The model's ground truth (`display_from_target`) at a board time, seconds.
 pub type TruthAt = Box<dyn Fn(f64) -> Isometry3<f64>>;
@@ -284,35 +283,6 @@ impl Output {
             tracing::debug!("{e}");
         }
     }
-}
-
-/// Opens the ground-truth service of `device`, as the sim driver does.
-pub fn open_truth(
-    node: &iceoryx2::node::Node<ipc::Service>,
-    bus: &trackbus_schema::BusName,
-    device: &Name,
-) -> anyhow::Result<TruthPublisher> {
-    let name = bus.truth_service(device)?;
-    let service = node
-        .service_builder(&name)
-        .publish_subscribe::<RawSample>()
-        .user_header::<RawHeader>()
-        .max_publishers(2)
-        .max_subscribers(8)
-        .subscriber_max_buffer_size(1024)
-        .history_size(0)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "cannot open {name}: {}",
-                trackbus_schema::explain::pubsub_open_or_create(e)
-            )
-        })?;
-    service
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("cannot publish ground truth on {name}: {e:?}"))
 }
 
 fn publish_truth(

@@ -13,7 +13,7 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Parser;
 use iceoryx2::prelude::ipc;
-use trackbus_lighthouse::driver::{Output, Silence, open_truth, sleep_until};
+use trackbus_lighthouse::driver::{Output, Silence, sleep_until};
 use trackbus_lighthouse::offline::{self, Format};
 use trackbus_lighthouse::pipeline::Pipeline;
 use trackbus_lighthouse::solve::Layout;
@@ -27,6 +27,7 @@ use trackbus_support::lab::lighthouse::{
     AngleModel, LighthouseOptions, LighthouseSource, UpdateMode,
 };
 use trackbus_support::port::{self, WaitEnd};
+use trackbus_support::publish::open_truth;
 use trackbus_support::{
     Backoff, DriverArgs, DriverKind, LogFormat, RawPublisher, Shutdown, driver_node_name, join,
     logging,

@@ -13,7 +13,6 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::ipc;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -100,7 +99,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut publisher =
         RawPublisher::open(&node, &setup.bus, setup.device_id, period_nanos, &shutdown)
             .with_context(|| format!("cannot publish on bus {}", setup.bus))?;
-    let truth = open_truth(&node, &setup)?;
+    let truth = trackbus_support::publish::open_truth(&node, &setup.bus, &setup.device_id)?;
     let device = setup.device_id;
     tracing::info!(
         bus = %setup.bus,
@@ -188,34 +187,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-type TruthPublisher = Publisher<ipc::Service, RawSample, RawHeader>;
-
-fn open_truth(
-    node: &iceoryx2::node::Node<ipc::Service>,
-    setup: &trackbus_support::DriverSetup,
-) -> anyhow::Result<TruthPublisher> {
-    let name = setup.bus.truth_service(&setup.device_id)?;
-    let service = node
-        .service_builder(&name)
-        .publish_subscribe::<RawSample>()
-        .user_header::<RawHeader>()
-        .max_publishers(2)
-        .max_subscribers(8)
-        .subscriber_max_buffer_size(1024)
-        .history_size(0)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "cannot open {name}: {}",
-                trackbus_schema::explain::pubsub_open_or_create(e)
-            )
-        })?;
-    service
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("cannot publish ground truth on {name}: {e:?}"))
-}
+type TruthPublisher = trackbus_support::publish::TruthPublisher<ipc::Service>;
 
 fn publish_truth(
     truth: &TruthPublisher,

@@ -466,3 +466,64 @@ fn open_status<S: Service>(
         }
     }
 }
+
+/// The ground-truth publisher of a simulated device: what the sim tracker,
+/// the simulated camera and the simulated base station publish on
+/// `<bus>/v1/truth/<device>` for tests and `trackbus eval` to compare with.
+pub type TruthPublisher<S> = Publisher<S, RawSample, RawHeader>;
+
+/// Why a simulated device cannot publish its ground truth.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenTruthError {
+    /// The device id makes no valid service name.
+    #[error("no truth service for this device: {0}")]
+    Name(#[from] trackbus_schema::NameError),
+    /// The truth service cannot be opened or created.
+    #[error("cannot open {service}: {hint}")]
+    Open {
+        /// The service.
+        service: String,
+        /// What it means.
+        hint: &'static str,
+    },
+    /// The service is there but refuses another publisher.
+    #[error("cannot publish ground truth on {service}")]
+    Publisher {
+        /// The service.
+        service: String,
+        /// iceoryx2's error.
+        #[source]
+        source: PublisherCreateError,
+    },
+}
+
+/// Opens (or creates) the ground-truth service of `device` with the QoS
+/// every simulated device uses, and a publisher on it.
+pub fn open_truth<S: Service>(
+    node: &Node<S>,
+    bus: &BusName,
+    device: &Name,
+) -> Result<TruthPublisher<S>, OpenTruthError> {
+    let name = bus.truth_service(device)?;
+    let service = node
+        .service_builder(&name)
+        .publish_subscribe::<RawSample>()
+        .user_header::<RawHeader>()
+        .max_publishers(2)
+        .max_subscribers(8)
+        .subscriber_max_buffer_size(1024)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| OpenTruthError::Open {
+            service: name.to_string(),
+            hint: explain::pubsub_open_or_create(e),
+        })?;
+    service
+        .publisher_builder()
+        .create()
+        .map_err(|source| OpenTruthError::Publisher {
+            service: name.to_string(),
+            source,
+        })
+}
