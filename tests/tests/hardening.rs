@@ -380,22 +380,23 @@ fn issue7_garbage_on_the_raw_service_cannot_fill_the_device_table() {
                 .filter(|s| s.untracked_samples > 0 && s.device_count == 64)
         });
         // ...and a real driver not in the lab, started now, is tracked once
-        // the strangers have expired.
+        // the strangers have expired. (It may take the first slot that
+        // frees: on a loaded machine the strangers' last samples, and so
+        // their expiries, spread out; wait for all of them to go.)
         let mut late = bus.spawn(
             "trackbus-sim",
             &["--bus", &bus.name, "--device-id", "late", "--rate", "50"],
         );
         let s = wait_for(
             Duration::from_secs(30),
-            "the late driver in the status",
+            "the late driver in the status and the strangers gone",
             || {
-                status
-                    .try_latest()
-                    .filter(|s| device(s, "late").is_some_and(|d| d.received > 0))
+                status.try_latest().filter(|s| {
+                    device(s, "late").is_some_and(|d| d.received > 0) && s.device_count <= 3
+                })
             },
         );
         assert!(s.expired_devices >= 60, "expired {}", s.expired_devices);
-        assert!(s.device_count <= 3, "{} entries", s.device_count);
         // The lab's device never left.
         assert!(device(&s, "head").is_some());
         fresh_after(&mut reader, now_nanos(), LONG, "the head is still fresh");
