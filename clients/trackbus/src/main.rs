@@ -41,6 +41,7 @@ enum Command {
     Replay(command::replay::ReplayArgs),
     Bridge(command::bridge::Args),
     Filter(command::filter::FilterArgs),
+    Calibrate(command::calibrate::CalibrateArgs),
 }
 
 fn main() -> ExitCode {
@@ -60,6 +61,7 @@ fn main() -> ExitCode {
         Command::Replay(a) => command::replay::run(a).map(|()| ExitCode::SUCCESS),
         Command::Bridge(a) => command::bridge::run(a),
         Command::Filter(a) => command::filter::run_command(a).map(|()| ExitCode::SUCCESS),
+        Command::Calibrate(a) => command::calibrate::run(a),
     };
     match result {
         Ok(code) => code,

@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod bridge;
+pub mod calibrate;
 pub mod eval;
 pub mod filter;
 pub mod latency;
