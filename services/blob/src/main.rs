@@ -224,7 +224,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
                     .unwrap_or(0)
             };
             tracing::info!(
-                rate_hz = format!("{rate:.1}"),
+                rate_hz = (rate * 10.0).round() / 10.0,
                 frames = c.frames,
                 published = publisher.counters().published,
                 too_few = c.too_few,

@@ -185,7 +185,7 @@ impl Output {
             let a = pipeline.assembly();
             let c = pipeline.counters();
             tracing::info!(
-                rate_hz = format!("{rate:.1}"),
+                rate_hz = (rate * 10.0).round() / 10.0,
                 poses = self.poses,
                 solves = c.attempted,
                 too_few = c.too_few,

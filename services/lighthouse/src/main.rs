@@ -272,7 +272,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         source = ?options.source,
         photodiodes = photodiodes.len(),
         update = options.update.as_str(),
-        rate_hz = format!("{natural_hz:.1}"),
+        rate_hz = (natural_hz * 10.0).round() / 10.0,
         session = out.publisher.session(),
         "streaming"
     );

@@ -172,7 +172,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         if let Some(rate) = summary.due() {
             let c = publisher.counters();
             tracing::info!(
-                rate_hz = format!("{rate:.1}"),
+                rate_hz = (rate * 10.0).round() / 10.0,
                 lost_on_bus = publisher.lost_on_bus(),
                 published = c.published,
                 failed = c.failed,

@@ -142,7 +142,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         bind = %bind,
         format = format.as_str(),
         rate = %rate.map_or("every update".to_owned(), |r| format!("{r} Hz")),
-        targets = %cfg.targets.join(","),
+        targets = ?cfg.targets,
         "UDP output running"
     );
     if bind.ip() == unspecified {

@@ -134,7 +134,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         bus = %bus,
         listen = %listen,
         port = server.port,
-        trackers = %devices.join(" "),
+        trackers = ?devices,
         "VRPN server listening"
     );
     if !listen.is_loopback() {
