@@ -90,12 +90,16 @@ pub enum RejectReason {
     /// previous one, after a gap too long to integrate, without a gyroscope,
     /// or with an absurd rate.
     ImuSkipped = 12,
+    /// A sample without `t_sample` for a source that is aligned with
+    /// another by sample time (an opto-inertial target's camera frames and
+    /// IMU samples): its arrival time would mix two clocks' senses.
+    NoSampleTime = 13,
 }
 
 impl RejectReason {
     /// The reason for a wire value; unknown values read as `None`.
     pub fn from_u32(v: u32) -> Self {
-        const ALL: [RejectReason; 13] = [
+        const ALL: [RejectReason; 14] = [
             RejectReason::None,
             RejectReason::NonFinite,
             RejectReason::NotUnit,
@@ -109,6 +113,7 @@ impl RejectReason {
             RejectReason::ForeignClock,
             RejectReason::BadSensor,
             RejectReason::ImuSkipped,
+            RejectReason::NoSampleTime,
         ];
         ALL.get(v as usize).copied().unwrap_or(RejectReason::None)
     }
@@ -129,6 +134,7 @@ impl RejectReason {
             Self::ForeignClock => "foreign-clock",
             Self::BadSensor => "bad-sensor",
             Self::ImuSkipped => "imu-sample-skipped",
+            Self::NoSampleTime => "no-sample-time",
         }
     }
 }
@@ -402,7 +408,7 @@ mod tests {
 
     #[test]
     fn reject_reasons_round_trip() {
-        for v in 0..12 {
+        for v in 0..14 {
             assert_eq!(RejectReason::from_u32(v) as u32, v);
         }
         assert_eq!(RejectReason::from_u32(999), RejectReason::None);

@@ -20,9 +20,15 @@
 //! inverts the projection exactly instead of the paper's linear scale.
 //! [`project_pinhole`] is its forward model, used to generate test data.
 //!
-//! Frames: the camera looks along world −z (mounted above the workspace);
-//! image `u` grows along world x and `v` along world y (pick the signs of
-//! `C_x`, `C_y` for a different mounting). Output positions are metres.
+//! Frames: the camera looks along world −z (mounted above the workspace),
+//! the world frame right-handed with z up towards the camera. Image `u`
+//! (columns, rightwards) grows along world x and image `v` (rows,
+//! downwards) along world **−y**, as for any real, unmirrored camera seen
+//! from above: the pinhole model is that camera; the scale model's `C_y`
+//! is negative for it (the default), and other mountings pick the signs of
+//! `C_x`, `C_y`. The eq. 8 yaw is measured in the world's x-y plane
+//! ([`CameraModel::world_yaw`]) so it is the heading the IMU's yaw is
+//! compared with. Output positions are metres.
 
 use crate::quat::{self, Quat};
 
@@ -216,7 +222,7 @@ impl PinholeModel {
         let depth = self.led_spacing_m * cos_theta / d_norm;
         let [u, v] = leds.midpoint();
         let x = (u - self.principal[0]) * depth / self.focal[0];
-        let y = (v - self.principal[1]) * depth / self.focal[1];
+        let y = -(v - self.principal[1]) * depth / self.focal[1];
         Ok([x, y, self.camera_height_m - depth])
     }
 
@@ -240,10 +246,11 @@ impl PinholeModel {
             return Err(OptoError::TooClose(d_px));
         }
         let cos_theta = check_cos(w[0].hypot(w[1]) / quat::norm3(w).max(f64::MIN_POSITIVE))?;
+        // Image v grows downwards: along world −y (see the module notes).
         let ray = |p: &[f64; 2]| {
             [
                 (p[0] - self.principal[0]) / self.focal[0],
-                (p[1] - self.principal[1]) / self.focal[1],
+                -(p[1] - self.principal[1]) / self.focal[1],
                 -1.0,
             ]
         };
@@ -285,7 +292,7 @@ pub fn project_pinhole(m: &PinholeModel, p: &[f64; 3]) -> Option<[f64; 2]> {
     }
     Some([
         m.principal[0] + m.focal[0] * p[0] / depth,
-        m.principal[1] + m.focal[1] * p[1] / depth,
+        m.principal[1] - m.focal[1] * p[1] / depth,
     ])
 }
 
@@ -299,6 +306,21 @@ pub enum CameraModel {
 }
 
 impl CameraModel {
+    /// Eq. 8 in the world frame: the heading `atan2(Δy, Δx)` of the LED
+    /// 1 → LED 2 baseline in the world's x-y plane, radians (−π, π]. The
+    /// image's `atan2(v2−v1, u2−u1)` turns the other way for a camera seen
+    /// from above (v is down); this is the angle the IMU's yaw is compared
+    /// with. The scale model uses the signs of `C_x`, `C_y`, the pinhole
+    /// model its focal lengths.
+    pub fn world_yaw(&self, leds: &LedPair) -> f64 {
+        let du = leds.p2[0] - leds.p1[0];
+        let dv = leds.p2[1] - leds.p1[1];
+        match self {
+            Self::Scale(m) => (m.cy * dv).atan2(m.cx * du),
+            Self::Pinhole(m) => (-dv / m.focal[1]).atan2(du / m.focal[0]),
+        }
+    }
+
     /// Position of the LED midpoint for a frame, given the IMU orientation
     /// `q` (sensor → world) and the LED baseline in the sensor frame: the
     /// scale model uses eq. 3 with `cos θ` from [`foreshortening`], the
@@ -765,13 +787,63 @@ mod tests {
         }
     }
 
+    /// A real camera above the workspace looking down (world −z) is not a
+    /// mirror: image u grows along world x and image v (rows, downwards)
+    /// along world −y. The pinhole model and the eq. 8 yaw must give world
+    /// coordinates for it (they gave y and the yaw mirrored).
+    #[test]
+    fn a_physical_camera_looking_down_gives_world_coordinates() {
+        let m = pinhole();
+        let physical = |p: [f64; 3]| {
+            let d = m.camera_height_m - p[2];
+            [
+                m.principal[0] + m.focal[0] * p[0] / d,
+                m.principal[1] - m.focal[1] * p[1] / d,
+            ]
+        };
+        let centre = [0.05, 0.08, 0.1];
+        for yaw in [-2.5f64, -0.3, 0.6, 2.0] {
+            let q = quat::from_euler(0.1, -0.05, yaw);
+            let h = quat::rotate(&q, &[0.5 * SPACING, 0.0, 0.0]);
+            let leds = LedPair {
+                p1: physical([centre[0] - h[0], centre[1] - h[1], centre[2] - h[2]]),
+                p2: physical([centre[0] + h[0], centre[1] + h[1], centre[2] + h[2]]),
+            };
+            let model = CameraModel::Pinhole(m);
+            let p = model.position(&leds, &q, &[1.0, 0.0, 0.0]).unwrap();
+            for k in 0..3 {
+                assert!((p[k] - centre[k]).abs() < 1e-9, "{yaw}: {p:?}");
+            }
+            // The baseline's heading in the world's x-y plane.
+            let want = h[1].atan2(h[0]);
+            let err = wrap_angle(model.world_yaw(&leds) - want);
+            assert!(err.abs() < 0.01, "{yaw}: yaw error {err}");
+            // The scale model with the default signs (C_y < 0: v is down).
+            let scale = CameraModel::Scale(ScaleModel {
+                cx: 0.0022,
+                cy: -0.0022,
+                cz: 0.0235,
+                principal: [160.0, 120.0],
+                z_offset: -0.5,
+            });
+            let err = wrap_angle(scale.world_yaw(&leds) - want);
+            assert!(err.abs() < 0.01, "{yaw}: scale yaw error {err}");
+            let ps = scale.position(&leds, &q, &[1.0, 0.0, 0.0]).unwrap();
+            assert!(ps[1] > 0.0 && ps[0] > 0.0, "{ps:?}");
+        }
+    }
+
     #[test]
     fn eq8_optical_yaw_of_the_led_baseline() {
         let m = pinhole();
         for yaw in [-3.0f64, -1.0, 0.0, 0.5, 2.9] {
             let q = quat::from_euler(0.0, 0.0, yaw);
             let leds = leds_of(&m, &[0.05, 0.02, 0.1], &q);
-            let err = wrap_angle(optical_yaw(&leds) - yaw);
+            let world = CameraModel::Pinhole(m).world_yaw(&leds);
+            let err = wrap_angle(world - yaw);
+            assert!(err.abs() < 1e-9, "{yaw}: {world}");
+            // In the image (v down) the same baseline turns the other way.
+            let err = wrap_angle(optical_yaw(&leds) + yaw);
             assert!(err.abs() < 1e-9, "{yaw}: {}", optical_yaw(&leds));
         }
     }

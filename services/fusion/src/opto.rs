@@ -25,7 +25,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use trackbus_filters::opto::{self, CameraModel, Crosstalk, HeadingCorrector, LedPair, OptoError};
 use trackbus_filters::opto::{PinholeModel, ScaleModel};
 use trackbus_filters::quat::{self, Quat};
-use trackbus_schema::{Blobs, Contributors, Marg};
+use trackbus_schema::{Blob, Blobs, Contributors, Marg};
 use trackbus_support::lab::MadgwickOptions;
 use trackbus_support::lab::opto::{OpticalModel, OpticalOptions};
 
@@ -180,8 +180,14 @@ pub struct BadBlob;
 /// non-finite or outside the image.
 pub fn led_blobs(b: &Blobs) -> Result<Option<LedPair>, BadBlob> {
     let (w, h) = (f32::from(b.image_w_px), f32::from(b.image_h_px));
-    let mut used: Vec<_> = b.used().to_vec();
-    for x in &used {
+    // The two largest in one pass, no allocation (one call per frame): a
+    // blob ranks above another by size, then brightness; equal ones keep
+    // their order.
+    let rank = |x: &Blob| (x.size_px, x.intensity);
+    let above =
+        |a: &Blob, c: &Blob| rank(a).partial_cmp(&rank(c)) == Some(std::cmp::Ordering::Greater);
+    let mut best: [Option<&Blob>; 2] = [None, None];
+    for x in b.used() {
         let ok = [x.u_px, x.v_px, x.size_px, x.intensity]
             .iter()
             .all(|v| v.is_finite())
@@ -192,18 +198,20 @@ pub fn led_blobs(b: &Blobs) -> Result<Option<LedPair>, BadBlob> {
         if !ok {
             return Err(BadBlob);
         }
+        match best {
+            [None, _] => best[0] = Some(x),
+            [Some(first), _] if above(x, first) => best = [Some(x), best[0]],
+            [Some(_), None] => best[1] = Some(x),
+            [Some(_), Some(second)] if above(x, second) => best[1] = Some(x),
+            _ => {}
+        }
     }
-    if used.len() < 2 {
+    let [Some(a), Some(c)] = best else {
         return Ok(None);
-    }
-    used.sort_by(|a, c| {
-        (c.size_px, c.intensity)
-            .partial_cmp(&(a.size_px, a.intensity))
-            .unwrap_or(std::cmp::Ordering::Equal)
-    });
+    };
     Ok(Some(LedPair {
-        p1: [f64::from(used[0].u_px), f64::from(used[0].v_px)],
-        p2: [f64::from(used[1].u_px), f64::from(used[1].v_px)],
+        p1: [f64::from(a.u_px), f64::from(a.v_px)],
+        p2: [f64::from(c.u_px), f64::from(c.v_px)],
     }))
 }
 
@@ -326,13 +334,14 @@ impl OptoFusion {
             p1: leds.p2,
             p2: leds.p1,
         };
-        let err = |l: &LedPair| opto::wrap_angle(opto::optical_yaw(l) - predicted).abs();
+        let model = self.spec.model;
+        let err = |l: &LedPair| opto::wrap_angle(model.world_yaw(l) - predicted).abs();
         let leds = if err(&swapped) < err(leds) {
             swapped
         } else {
             *leds
         };
-        let q = self.heading.update(q_imu, opto::optical_yaw(&leds));
+        let q = self.heading.update(q_imu, model.world_yaw(&leds));
         let p = self.spec.model.position(&leds, &q, &self.spec.baseline)?;
         let p = self.spec.crosstalk.apply(&p);
         if !p.iter().all(|v| v.is_finite()) {
@@ -351,7 +360,7 @@ mod tests {
     use super::*;
     use trackbus_filters::generate::{ImuModel, ImuModelConfig};
     use trackbus_filters::opto::project_pinhole;
-    use trackbus_schema::{Blob, MAX_BLOBS};
+    use trackbus_schema::MAX_BLOBS;
 
     const SPACING: f64 = 0.06;
 
@@ -571,6 +580,47 @@ mod tests {
             let (dp, _) = errors(*t, r);
             assert!(dp < 0.04, "{t}: {dp}");
         }
+    }
+
+    #[test]
+    fn led_blobs_takes_the_two_largest_then_brightest() {
+        let blob = |u: f32, size: f32, intensity: f32| Blob {
+            u_px: u,
+            v_px: 10.0,
+            size_px: size,
+            intensity,
+        };
+        let mut blobs = [Blob::default(); MAX_BLOBS];
+        blobs[..5].copy_from_slice(&[
+            blob(1.0, 2.0, 0.5),
+            blob(2.0, 5.0, 0.5),
+            blob(3.0, 3.0, 0.5),
+            blob(4.0, 5.0, 0.9),
+            blob(5.0, 1.0, 1.0),
+        ]);
+        let b = Blobs {
+            image_w_px: 320,
+            image_h_px: 240,
+            count: 5,
+            reserved: 0,
+            blobs,
+        };
+        let p = led_blobs(&b).unwrap().unwrap();
+        assert_eq!((p.p1[0], p.p2[0]), (4.0, 2.0));
+        // Fewer than two: none; a bad one anywhere: refused.
+        let one = Blobs { count: 1, ..b };
+        assert_eq!(led_blobs(&one), Ok(None));
+        let mut bad = b;
+        bad.blobs[4].v_px = f32::NAN;
+        assert_eq!(led_blobs(&bad), Err(BadBlob));
+        // Three equal blobs: the first two, in order.
+        let mut equal = b;
+        for k in 0..3 {
+            equal.blobs[k] = blob(k as f32, 2.0, 0.5);
+        }
+        equal.count = 3;
+        let p = led_blobs(&equal).unwrap().unwrap();
+        assert_eq!((p.p1[0], p.p2[0]), (0.0, 1.0));
     }
 
     #[test]

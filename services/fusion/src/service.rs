@@ -797,10 +797,19 @@ impl<S: Service> Fusion<S> {
         let period = self.devices.entries()[idx].period_nanos();
         if let Input::Blobs(b) = &input {
             // Camera frames feed the opto-inertial targets' state; their
-            // poses come at the IMU's samples.
+            // poses come at the IMU's samples. Frames and IMU samples are
+            // aligned by t_sample alone.
+            let mut used = false;
             for (camera, o) in self.opto.iter_mut().flatten() {
                 if *camera == idx {
-                    o.frame(sample_time(h), b);
+                    match opto_sample_time(h) {
+                        Ok(t) => o.frame(t, b),
+                        Err((why, detail)) if !used => {
+                            self.devices.reject(idx, why, || detail);
+                        }
+                        Err(_) => {}
+                    }
+                    used = true;
                 }
             }
             return;
@@ -817,7 +826,14 @@ impl<S: Service> Fusion<S> {
                     let Some(Some((_, o))) = self.opto.get_mut(ti) else {
                         continue;
                     };
-                    match o.marg(sample_time(h), m) {
+                    let t = match opto_sample_time(h) {
+                        Ok(t) => t,
+                        Err((why, detail)) => {
+                            self.devices.reject(idx, why, || detail);
+                            continue;
+                        }
+                    };
+                    match o.marg(t, m) {
                         Ok(r) => Reading {
                             position: r.position,
                             rotation: Some(r.rotation),
@@ -825,7 +841,7 @@ impl<S: Service> Fusion<S> {
                         },
                         Err(why) => {
                             let target = self.targets[ti].spec.name;
-                            self.devices.reject(idx, RejectReason::ImuSkipped, || {
+                            self.devices.reject(idx, marg_skip_reason(&why), || {
                                 format!("target {target}: {why}")
                             });
                             continue;
@@ -835,17 +851,9 @@ impl<S: Service> Fusion<S> {
                 // The target's own Madgwick filter, in t_sample order.
                 Input::Marg(m) => match self.targets[ti].marg_reading(sample_time(h), m) {
                     Ok(r) => r,
-                    Err(crate::inertial::InertialSkip::Filter(
-                        trackbus_filters::Skip::NonFinite,
-                    )) => {
-                        self.devices.reject(idx, RejectReason::NonFinite, || {
-                            "a MARG sample holds a non-finite number".to_owned()
-                        });
-                        continue;
-                    }
                     Err(why) => {
                         let target = self.targets[ti].spec.name;
-                        self.devices.reject(idx, RejectReason::ImuSkipped, || {
+                        self.devices.reject(idx, marg_skip_reason(&why), || {
                             format!("target {target}: {why}")
                         });
                         continue;
@@ -1140,6 +1148,34 @@ fn publishable(pose: &Pose, workspace_m: f64) -> bool {
         && norm2.sqrt() <= workspace_m
 }
 
+/// How a MARG sample the orientation filter refused is counted: a
+/// non-finite number as `non-finite` (as for every other kind of sample),
+/// anything else the filter skipped as `imu-sample-skipped`. The same for
+/// a plain MARG target and an opto-inertial one.
+pub fn marg_skip_reason(why: &crate::inertial::InertialSkip) -> RejectReason {
+    match why {
+        crate::inertial::InertialSkip::Filter(trackbus_filters::Skip::NonFinite) => {
+            RejectReason::NonFinite
+        }
+        _ => RejectReason::ImuSkipped,
+    }
+}
+
+/// The time an opto-inertial target aligns a camera frame or an IMU sample
+/// by: its `t_sample`, never the arrival time (`t_read` is another sense of
+/// time; mixing it with the other device's `t_sample` would misalign the
+/// orientation used for a frame). A sample without `t_sample` is refused.
+pub fn opto_sample_time(h: &RawHeader) -> Result<u64, (RejectReason, String)> {
+    if h.t_sample_nanos > 0 {
+        Ok(h.t_sample_nanos)
+    } else {
+        Err((
+            RejectReason::NoSampleTime,
+            "a sample without t_sample for an opto-inertial target (camera frames and IMU samples are aligned by t_sample only)".to_owned(),
+        ))
+    }
+}
+
 /// `t_sample`, or `t_read` for a driver that sets none.
 fn sample_time(h: &RawHeader) -> u64 {
     if h.t_sample_nanos > 0 {
@@ -1356,6 +1392,29 @@ mod tests {
         let mut s = ok;
         s.sensor = 40;
         assert_eq!(why(&h, &s), RejectReason::BadSensor);
+    }
+
+    #[test]
+    fn a_non_finite_marg_sample_is_counted_as_non_finite_on_every_target() {
+        use crate::inertial::InertialSkip;
+        assert_eq!(
+            marg_skip_reason(&InertialSkip::Filter(trackbus_filters::Skip::NonFinite)),
+            RejectReason::NonFinite
+        );
+        assert_eq!(
+            marg_skip_reason(&InertialSkip::NoGyro),
+            RejectReason::ImuSkipped
+        );
+    }
+
+    #[test]
+    fn opto_samples_are_aligned_by_t_sample_only() {
+        let mut h = header(0);
+        h.t_read_nanos = NOW;
+        let (why, _) = opto_sample_time(&h).unwrap_err();
+        assert_eq!(why, RejectReason::NoSampleTime);
+        h.t_sample_nanos = NOW - 5;
+        assert_eq!(opto_sample_time(&h), Ok(NOW - 5));
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //! model = "scale"                 # or "pinhole" with [..optical.pinhole]
 //! [targets.hand.optical.scale]    # eq. 1–3 factors
 //! cx = 0.0022
-//! cy = 0.0022
+//! cy = -0.0022                   # image v grows downwards: world −y
 //! cz = 0.0235
 //! principal = [160.0, 120.0]
 //! z_offset_m = -0.5
@@ -57,7 +57,7 @@ impl Default for ScaleOptions {
     fn default() -> Self {
         Self {
             cx: 0.0022,
-            cy: 0.0022,
+            cy: -0.0022,
             cz: 0.0235,
             principal: [160.0, 120.0],
             z_offset_m: -0.5,
