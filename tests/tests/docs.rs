@@ -10,7 +10,10 @@
 //!   option, or a value that does not parse, fails);
 //! - every line of a ```` ```sh run ```` block runs, and exits 0 (or the `# exit N`
 //!   it names), in a scratch lab directory next to a running demo lab;
-//! - the driver of `docs/writing-a-driver.md` works as the page says.
+//! - the driver of `docs/writing-a-driver.md` works as the page says;
+//! - every ```` ```toml ```` block that is a lab file or a piece of one
+//!   (its first table is a lab file's) passes the real lab parser, a piece
+//!   made whole as the rules say.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests unwrap: a failure is the report
 
@@ -777,4 +780,201 @@ fn the_example_driver_of_the_guide_runs_as_an_exec_device() {
     assert!(in_time, "trackbus up did not stop: {}", up.stderr());
     assert!(status.is_some_and(|s| s.success()), "{}", up.stderr());
     bus.assert_clean();
+}
+
+/// The first table header of a TOML block (`[lab]`, `[devices.cam.blob]`,
+/// `[[photodiode]]`), comments and keys before it skipped.
+fn first_table(lines: &[(usize, String)]) -> Option<String> {
+    lines.iter().map(|(_, l)| l.trim()).find_map(|l| {
+        l.starts_with('[')
+            .then(|| l.split('#').next().unwrap_or(l).trim().to_owned())
+    })
+}
+
+/// Whether a ```toml block is a lab file or a piece of one: its first table
+/// is one of the lab file's own (`[lab]`, `[fusion]`, `[restart]`,
+/// `[devices.…]`, `[targets.…]`, `[outputs.…]`, `[bridge]`). Other TOML
+/// (`[dependencies]` of a Cargo.toml, `[systems.…]` of a registration file,
+/// `[[photodiode]]` of a photodiode layout) is another file's.
+fn is_lab_block(lines: &[(usize, String)]) -> bool {
+    let Some(t) = first_table(lines) else {
+        return false;
+    };
+    let name = t.trim_start_matches('[').trim_end_matches(']').trim();
+    let top = name.split('.').next().unwrap_or("").trim();
+    !t.starts_with("[[")
+        && matches!(
+            top,
+            "lab" | "fusion" | "restart" | "devices" | "targets" | "outputs" | "bridge"
+        )
+}
+
+/// A lab fragment made a whole lab: a device whose `driver` the block does
+/// not set takes the driver its section names (`[devices.cam.blob.v4l2]` is a
+/// `blob` device); a device a target, an output or the bridge names that
+/// the block does not define is added as a simulated one (`driver =
+/// "sim"`), and so is a target an output names.
+fn complete_lab(text: &str) -> Result<String, String> {
+    const DRIVERS: [&str; 6] = ["sim", "fastrak", "marg", "vrpn", "lighthouse", "blob"];
+    let mut doc: toml::Table = text.parse().map_err(|e| format!("not TOML: {e}"))?;
+    let devices = doc
+        .entry("devices")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let Some(devices) = devices.as_table_mut() {
+        for (id, device) in devices.iter_mut() {
+            let Some(device) = device.as_table_mut() else {
+                continue;
+            };
+            if device.contains_key("driver") {
+                continue;
+            }
+            let named: Vec<&str> = DRIVERS
+                .into_iter()
+                .filter(|d| device.get(*d).is_some_and(toml::Value::is_table))
+                .collect();
+            match named.as_slice() {
+                [d] => {
+                    device.insert("driver".into(), (*d).into());
+                }
+                _ => {
+                    return Err(format!(
+                        "device {id} has no driver and no one driver section"
+                    ));
+                }
+            }
+        }
+    }
+    // Devices and targets named but not defined by the block.
+    let mut named_devices = BTreeSet::new();
+    let mut named_targets = BTreeSet::new();
+    let strings = |v: Option<&toml::Value>| -> Vec<String> {
+        match v {
+            Some(toml::Value::String(s)) => vec![s.clone()],
+            Some(toml::Value::Array(a)) => a
+                .iter()
+                .filter_map(|x| x.as_str().map(str::to_owned))
+                .collect(),
+            _ => Vec::new(),
+        }
+    };
+    if let Some(targets) = doc.get("targets").and_then(toml::Value::as_table) {
+        for t in targets.values() {
+            named_devices.extend(strings(t.get("device")));
+            named_devices.extend(strings(t.get("devices")));
+            if let Some(optical) = t.get("optical") {
+                named_devices.extend(strings(optical.get("device")));
+            }
+        }
+    }
+    if let Some(outputs) = doc.get("outputs").and_then(toml::Value::as_table) {
+        for o in outputs.values().filter_map(toml::Value::as_table) {
+            named_targets.extend(strings(o.get("targets")));
+            for sender in o.values().filter_map(toml::Value::as_table) {
+                named_targets.extend(strings(sender.get("targets")));
+            }
+        }
+    }
+    if let Some(bridge) = doc.get("bridge") {
+        named_devices.extend(strings(bridge.get("devices")));
+        named_targets.extend(strings(bridge.get("targets")));
+    }
+    let targets = doc
+        .entry("targets")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let Some(targets) = targets.as_table_mut() {
+        for t in named_targets {
+            if !targets.contains_key(&t) {
+                let mut target = toml::Table::new();
+                target.insert("device".into(), "doc-check-sim".into());
+                targets.insert(t, toml::Value::Table(target));
+                named_devices.insert("doc-check-sim".into());
+            }
+        }
+    }
+    if let Some(devices) = doc.get_mut("devices").and_then(toml::Value::as_table_mut) {
+        for d in named_devices {
+            if !devices.contains_key(&d) {
+                let mut device = toml::Table::new();
+                device.insert("driver".into(), "sim".into());
+                devices.insert(d, toml::Value::Table(device));
+            }
+        }
+    }
+    toml::to_string(&doc).map_err(|e| e.to_string())
+}
+
+#[test]
+fn fragments_are_completed_into_a_lab() {
+    let lines = |s: &str| -> Vec<(usize, String)> {
+        s.lines()
+            .enumerate()
+            .map(|(i, l)| (i + 1, l.to_owned()))
+            .collect()
+    };
+    assert!(is_lab_block(&lines("# a lab\n[devices.cam.blob]\nx = 1")));
+    assert!(is_lab_block(&lines("[lab]\nname = \"x\"")));
+    assert!(!is_lab_block(&lines("[dependencies]\ntrackbus = \"1\"")));
+    assert!(!is_lab_block(&lines("[systems.fastrak]")));
+    assert!(!is_lab_block(&lines("[[photodiode]]")));
+    assert!(!is_lab_block(&lines("filter = 1")));
+    let lab = complete_lab("[devices.cam.blob.sim]\n[targets.t]\ndevice = \"other\"\n").unwrap();
+    let doc: toml::Table = lab.parse().unwrap();
+    assert_eq!(
+        doc["devices"]["cam"]["driver"].as_str(),
+        Some("blob"),
+        "{lab}"
+    );
+    assert_eq!(
+        doc["devices"]["other"]["driver"].as_str(),
+        Some("sim"),
+        "{lab}"
+    );
+    // A wrong key is still wrong once completed: the check can fail.
+    let wrong = complete_lab("[devices.tracker.sim]\nno_such_key = 1\n").unwrap();
+    assert!(trackbus_support::lab::Lab::parse(&wrong, None).is_err());
+}
+
+#[test]
+fn every_lab_block_in_the_docs_parses_with_the_lab_parser() {
+    let mut checked = 0;
+    let mut problems = Vec::new();
+    for page in command_pages() {
+        let text = std::fs::read_to_string(&page).unwrap();
+        let (_, blocks) = parse_page(&text);
+        for b in blocks {
+            let lang = b.info.split_whitespace().next().unwrap_or("");
+            if lang != "toml" || !is_lab_block(&b.lines) {
+                continue;
+            }
+            let at = format!("{}:{}", rel(&page), b.lines.first().map_or(0, |l| l.0));
+            let skipped = b.info.contains("not checked")
+                || b.lines
+                    .first()
+                    .is_some_and(|(_, l)| l.trim_end().ends_with("# not checked"));
+            if skipped {
+                continue;
+            }
+            checked += 1;
+            let body: Vec<&str> = b.lines.iter().map(|(_, l)| l.as_str()).collect();
+            let body = body.join("\n");
+            let result = complete_lab(&body).and_then(|lab| {
+                trackbus_support::lab::Lab::parse(&lab, None)
+                    .map(|_| ())
+                    .map_err(|e| format!("{e}\n--- completed as ---\n{lab}"))
+            });
+            if let Err(e) = result {
+                problems.push(format!("{at}: the lab parser refuses this block: {e}"));
+            }
+        }
+    }
+    assert!(
+        checked > 10,
+        "only {checked} lab blocks found: is the rule right?"
+    );
+    assert!(
+        problems.is_empty(),
+        "{} of {checked} lab blocks do not parse (rules: docs/README.md):\n{}",
+        problems.len(),
+        problems.join("\n\n")
+    );
 }
