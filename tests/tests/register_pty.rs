@@ -188,11 +188,15 @@ impl Pty {
     }
 
     /// The current screen: the last complete frame (frames start at the
-    /// cursor-home escape), ANSI stripped.
+    /// cursor-home escape, `ESC [ H` or `ESC [ 1 ; 1 H`), ANSI stripped.
     fn screen(&self) -> String {
         let raw = self.raw();
         let text = String::from_utf8_lossy(&raw).into_owned();
-        let start = text.rfind("\x1b[H").unwrap_or(0);
+        let start = ["\x1b[H", "\x1b[1;1H"]
+            .iter()
+            .filter_map(|home| text.rfind(home))
+            .max()
+            .unwrap_or(0);
         strip_ansi(&text[start..])
     }
 
@@ -462,7 +466,8 @@ fn without_a_fusion_service_the_wizard_says_so_and_ctrl_c_restores_the_terminal(
             LONG,
         );
         assert_eq!(w.lflag() & libc::ECHO, 0);
-        // Ctrl-C: the terminal raises SIGINT; the wizard quits cleanly.
+        // Ctrl-C (a key in raw mode, SIGINT otherwise): the wizard quits
+        // cleanly.
         w.press("\x03");
         let status = w.wait_exit(LONG);
         assert!(status.success(), "{status}");

@@ -1,18 +1,25 @@
-//! The terminal for the wizard: raw mode through termios (no echo, no line
-//! buffering, keys read as they are pressed), the alternate screen, drawing
-//! with ANSI escapes, the bell. The terminal is restored when the
-//! [`RawTerminal`] is dropped, and by a panic hook if the program panics.
+//! The terminal for the wizard, through crossterm: raw mode (no echo, no
+//! line buffering, keys read as they are pressed), key decoding, the window
+//! size, the alternate screen, drawing, the bell. The terminal is restored
+//! when the [`RawTerminal`] is dropped, and by a panic hook if the program
+//! panics.
+//!
+//! crossterm's raw mode is the full one (`cfmakeraw`): output processing is
+//! off, so every line break drawn is `\r\n`, and Ctrl-C no longer raises
+//! SIGINT but arrives as a key, [`Key::Interrupt`], which the screens treat
+//! as the signal was treated before: quit at once, nothing saved.
 
 use std::io::{self, Write};
-use std::sync::{Mutex, Once};
+use std::sync::Once;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-/// The settings before raw mode, while raw mode is on.
-static SAVED: Mutex<Option<libc::termios>> = Mutex::new(None);
-static HOOK: Once = Once::new();
+use crossterm::event::{self, Event, KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
+use crossterm::{cursor, queue, terminal};
 
-const ENTER_SCREEN: &str = "\x1b[?1049h\x1b[?25l\x1b[H\x1b[2J";
-const LEAVE_SCREEN: &str = "\x1b[0m\x1b[?25h\x1b[?1049l";
+/// Raw mode and the alternate screen are on.
+static ACTIVE: AtomicBool = AtomicBool::new(false);
+static HOOK: Once = Once::new();
 
 /// ANSI styles.
 pub const BOLD: &str = "\x1b[1m";
@@ -48,38 +55,90 @@ pub enum Key {
     Left,
     /// Arrow right.
     Right,
+    /// Ctrl-C (in raw mode a key, not SIGINT): quit now.
+    Interrupt,
 }
 
-/// Restores the saved settings and leaves the alternate screen (once).
+/// The wizard's key for a crossterm key event (releases and keys the
+/// wizard has no use for are `None`).
+fn key_of(k: KeyEvent) -> Option<Key> {
+    if k.kind == KeyEventKind::Release {
+        return None;
+    }
+    let ctrl = k.modifiers.contains(KeyModifiers::CONTROL);
+    Some(match k.code {
+        KeyCode::Char('c' | 'C') if ctrl => Key::Interrupt,
+        // Ctrl-J is a line feed, Ctrl-H the old backspace.
+        KeyCode::Char('j') if ctrl => Key::Enter,
+        KeyCode::Char('h') if ctrl => Key::Backspace,
+        KeyCode::Char(_) if ctrl || k.modifiers.contains(KeyModifiers::ALT) => return None,
+        KeyCode::Char(c) => Key::Char(c),
+        KeyCode::Enter => Key::Enter,
+        KeyCode::Backspace | KeyCode::Delete => Key::Backspace,
+        KeyCode::Esc => Key::Esc,
+        KeyCode::Tab => Key::Tab,
+        KeyCode::Up => Key::Up,
+        KeyCode::Down => Key::Down,
+        KeyCode::Left => Key::Left,
+        KeyCode::Right => Key::Right,
+        _ => return None,
+    })
+}
+
+/// Leaves the alternate screen and raw mode (once).
 fn restore() {
-    let saved = SAVED.lock().map(|mut s| s.take()).unwrap_or(None);
-    if let Some(t) = saved {
-        // SAFETY: tcsetattr on stdin with settings tcgetattr returned for it.
-        unsafe {
-            libc::tcsetattr(libc::STDIN_FILENO, libc::TCSANOW, &t);
-        }
+    if ACTIVE.swap(false, Ordering::SeqCst) {
         let mut out = io::stdout();
-        let _ = out.write_all(LEAVE_SCREEN.as_bytes());
+        let _ = crossterm::execute!(
+            out,
+            crossterm::style::ResetColor,
+            cursor::Show,
+            terminal::LeaveAlternateScreen
+        );
+        let _ = out.write_all(RESET.as_bytes());
         let _ = out.flush();
+        let _ = terminal::disable_raw_mode();
     }
 }
 
-/// Raw mode on stdin, alternate screen on stdout, until dropped.
+/// Raw mode on the terminal, alternate screen on stdout, until dropped.
 #[derive(Debug)]
 pub struct RawTerminal {
-    last_frame: String,
-    pending: Vec<u8>,
+    last_frame: Vec<u8>,
 }
 
 impl RawTerminal {
     /// Switches the terminal to raw mode and the alternate screen.
-    pub fn enter() -> io::Result<Self> {
-        // SAFETY: a zeroed termios is a valid out-parameter; tcgetattr fills it.
-        let mut t: libc::termios = unsafe { std::mem::zeroed() };
-        // SAFETY: tcgetattr on stdin with a valid pointer.
-        if unsafe { libc::tcgetattr(libc::STDIN_FILENO, &mut t) } != 0 {
-            return Err(io::Error::last_os_error());
-        }
+    ///
+    /// When the terminal hangs up, crossterm 0.29's event reader retries the
+    /// read that returns nothing in a loop that never returns; SIGHUP sets
+    /// `shutdown`, so a watchdog ends the process (exit 1, as the read error
+    /// did before) if the screen is still up 2 s after a stop was asked for.
+    pub fn enter(shutdown: &trackbus_support::Shutdown) -> io::Result<Self> {
+        let t = Self::enter_screen()?;
+        let shutdown = shutdown.clone();
+        let _ = std::thread::Builder::new()
+            .name("terminal-watchdog".into())
+            .spawn(move || {
+                while ACTIVE.load(Ordering::SeqCst) {
+                    if shutdown.requested() {
+                        let deadline = std::time::Instant::now() + Duration::from_secs(2);
+                        while ACTIVE.load(Ordering::SeqCst) {
+                            if std::time::Instant::now() > deadline {
+                                restore();
+                                std::process::exit(1);
+                            }
+                            std::thread::sleep(Duration::from_millis(50));
+                        }
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+            });
+        Ok(t)
+    }
+
+    fn enter_screen() -> io::Result<Self> {
         HOOK.call_once(|| {
             let previous = std::panic::take_hook();
             std::panic::set_hook(Box::new(move |info| {
@@ -87,71 +146,44 @@ impl RawTerminal {
                 previous(info);
             }));
         });
-        if let Ok(mut s) = SAVED.lock() {
-            *s = Some(t);
-        }
-        let mut raw = t;
-        // No echo, no line editing; Ctrl-C still raises SIGINT (handled as a
-        // clean quit). Output processing stays on, so "\n" is a new line.
-        raw.c_lflag &= !(libc::ICANON | libc::ECHO | libc::IEXTEN);
-        raw.c_iflag &= !(libc::IXON | libc::ICRNL);
-        raw.c_cc[libc::VMIN] = 0;
-        raw.c_cc[libc::VTIME] = 0;
-        // SAFETY: tcsetattr on stdin with a termios derived from its own.
-        if unsafe { libc::tcsetattr(libc::STDIN_FILENO, libc::TCSANOW, &raw) } != 0 {
-            let e = io::Error::last_os_error();
+        terminal::enable_raw_mode()?;
+        ACTIVE.store(true, Ordering::SeqCst);
+        let mut out = io::stdout();
+        let entered = crossterm::execute!(
+            out,
+            terminal::EnterAlternateScreen,
+            cursor::Hide,
+            cursor::MoveTo(0, 0),
+            terminal::Clear(terminal::ClearType::All)
+        );
+        if let Err(e) = entered {
             restore();
             return Err(e);
         }
-        let mut out = io::stdout();
-        out.write_all(ENTER_SCREEN.as_bytes())?;
-        out.flush()?;
         Ok(Self {
-            last_frame: String::new(),
-            pending: Vec::new(),
+            last_frame: Vec::new(),
         })
     }
 
     /// Keys pressed, waiting up to `timeout` for the first.
     pub fn keys(&mut self, timeout: Duration) -> io::Result<Vec<Key>> {
-        let mut fds = libc::pollfd {
-            fd: libc::STDIN_FILENO,
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        let ms = libc::c_int::try_from(timeout.as_millis()).unwrap_or(libc::c_int::MAX);
-        // SAFETY: poll on one valid pollfd.
-        let n = unsafe { libc::poll(&mut fds, 1, ms) };
-        if n < 0 {
-            let e = io::Error::last_os_error();
-            if e.kind() == io::ErrorKind::Interrupted {
-                return Ok(Vec::new());
+        let mut keys = Vec::new();
+        let mut wait = timeout;
+        while event::poll(wait)? {
+            match event::read()? {
+                Event::Key(k) => keys.extend(key_of(k)),
+                // Everything is drawn again at the new size.
+                Event::Resize(..) => self.last_frame.clear(),
+                _ => {}
             }
-            return Err(e);
+            wait = Duration::ZERO;
         }
-        if n > 0
-            && fds.revents & (libc::POLLHUP | libc::POLLERR) != 0
-            && fds.revents & libc::POLLIN == 0
-        {
-            return Err(io::Error::new(
-                io::ErrorKind::BrokenPipe,
-                "the terminal was closed",
-            ));
-        }
-        if n > 0 {
-            let mut buf = [0u8; 256];
-            // SAFETY: read into a buffer of the length given.
-            let got = unsafe { libc::read(libc::STDIN_FILENO, buf.as_mut_ptr().cast(), buf.len()) };
-            if got > 0 {
-                self.pending.extend_from_slice(&buf[..got as usize]);
-            }
-        }
-        Ok(parse_keys(&mut self.pending))
+        Ok(keys)
     }
 
     /// The terminal size (columns, rows); 80×24 when unknown.
     pub fn size() -> (usize, usize) {
-        match crossterm::terminal::size() {
+        match terminal::size() {
             Ok((c, r)) if c > 0 && r > 0 => (usize::from(c), usize::from(r)),
             _ => (80, 24),
         }
@@ -160,22 +192,12 @@ impl RawTerminal {
     /// Draws `lines` from the top, if they differ from the last frame.
     pub fn draw(&mut self, lines: &[String]) -> io::Result<()> {
         let (cols, rows) = Self::size();
-        let mut frame = String::from("\x1b[H");
-        let wrapped = wrap_lines(lines, cols);
-        for (i, line) in wrapped.iter().take(rows).enumerate() {
-            if i > 0 {
-                frame.push_str("\r\n");
-            }
-            frame.push_str(&fit(line, cols));
-            frame.push_str(RESET);
-            frame.push_str("\x1b[K");
-        }
-        frame.push_str("\x1b[J");
+        let frame = frame(lines, cols, rows)?;
         if frame == self.last_frame {
             return Ok(());
         }
         let mut out = io::stdout();
-        out.write_all(frame.as_bytes())?;
+        out.write_all(&frame)?;
         out.flush()?;
         self.last_frame = frame;
         Ok(())
@@ -193,6 +215,24 @@ impl Drop for RawTerminal {
     fn drop(&mut self) {
         restore();
     }
+}
+
+/// The bytes that draw `lines` wrapped to `cols` from the top left, each
+/// line cleared to its end, at most `rows` lines, the rest of the screen
+/// cleared. Lines are broken with `\r\n` (raw mode has no output processing).
+fn frame(lines: &[String], cols: usize, rows: usize) -> io::Result<Vec<u8>> {
+    let mut frame = Vec::new();
+    queue!(frame, cursor::MoveTo(0, 0))?;
+    for (i, line) in wrap_lines(lines, cols).iter().take(rows).enumerate() {
+        if i > 0 {
+            frame.extend_from_slice(b"\r\n");
+        }
+        frame.extend_from_slice(fit(line, cols).as_bytes());
+        frame.extend_from_slice(RESET.as_bytes());
+        queue!(frame, terminal::Clear(terminal::ClearType::UntilNewLine))?;
+    }
+    queue!(frame, terminal::Clear(terminal::ClearType::FromCursorDown))?;
+    Ok(frame)
 }
 
 /// `lines` wrapped at word boundaries to `cols` visible columns (textwrap;
@@ -260,62 +300,6 @@ pub fn width(line: &str) -> usize {
         }
     }
     n
-}
-
-/// Splits the bytes read so far into keys; an incomplete escape sequence
-/// or UTF-8 character stays in `pending`.
-fn parse_keys(pending: &mut Vec<u8>) -> Vec<Key> {
-    let mut keys = Vec::new();
-    let mut i = 0;
-    while i < pending.len() {
-        let b = pending[i];
-        let (key, used) = match b {
-            b'\r' | b'\n' => (Some(Key::Enter), 1),
-            0x7f | 0x08 => (Some(Key::Backspace), 1),
-            b'\t' => (Some(Key::Tab), 1),
-            0x1b => match pending.get(i + 1) {
-                Some(b'[') | Some(b'O') => match pending.get(i + 2) {
-                    Some(b'A') => (Some(Key::Up), 3),
-                    Some(b'B') => (Some(Key::Down), 3),
-                    Some(b'C') => (Some(Key::Right), 3),
-                    Some(b'D') => (Some(Key::Left), 3),
-                    Some(_) => {
-                        // Another sequence: skip to its final byte.
-                        let end = pending[i + 2..]
-                            .iter()
-                            .position(|c| (0x40..=0x7e).contains(c))
-                            .map_or(pending.len() - i, |p| p + 3);
-                        (None, end)
-                    }
-                    None => break,
-                },
-                Some(_) => (Some(Key::Esc), 1),
-                None => (Some(Key::Esc), 1),
-            },
-            0x00..=0x1f => (None, 1),
-            _ => {
-                let len = match b {
-                    0xc0..=0xdf => 2,
-                    0xe0..=0xef => 3,
-                    0xf0..=0xf7 => 4,
-                    _ => 1,
-                };
-                if i + len > pending.len() {
-                    break;
-                }
-                let c = std::str::from_utf8(&pending[i..i + len])
-                    .ok()
-                    .and_then(|s| s.chars().next());
-                (c.map(Key::Char), len)
-            }
-        };
-        if let Some(k) = key {
-            keys.push(k);
-        }
-        i += used;
-    }
-    pending.drain(..i.min(pending.len()));
-    keys
 }
 
 /// Big digits for the countdown, five rows each.
@@ -387,28 +371,43 @@ mod tests {
     use super::*;
 
     #[test]
-    fn keys_are_parsed_and_partial_sequences_wait() {
-        let mut p = b" q\r\x1b[A\x1b[Dx\x7f".to_vec();
+    fn keys_are_decoded_and_ctrl_c_interrupts() {
+        let k = |code, modifiers| key_of(KeyEvent::new(code, modifiers));
+        let none = KeyModifiers::NONE;
+        assert_eq!(k(KeyCode::Char(' '), none), Some(Key::Char(' ')));
+        assert_eq!(k(KeyCode::Char('é'), none), Some(Key::Char('é')));
         assert_eq!(
-            parse_keys(&mut p),
-            [
-                Key::Char(' '),
-                Key::Char('q'),
-                Key::Enter,
-                Key::Up,
-                Key::Left,
-                Key::Char('x'),
-                Key::Backspace
-            ]
+            k(KeyCode::Char('Q'), KeyModifiers::SHIFT),
+            Some(Key::Char('Q'))
         );
-        assert!(p.is_empty());
-        let mut p = b"\x1b[".to_vec();
-        assert!(parse_keys(&mut p).is_empty());
-        assert_eq!(p, b"\x1b[");
-        p.push(b'C');
-        assert_eq!(parse_keys(&mut p), [Key::Right]);
-        let mut p = "é".as_bytes().to_vec();
-        assert_eq!(parse_keys(&mut p), [Key::Char('é')]);
+        assert_eq!(k(KeyCode::Enter, none), Some(Key::Enter));
+        assert_eq!(k(KeyCode::Backspace, none), Some(Key::Backspace));
+        assert_eq!(k(KeyCode::Esc, none), Some(Key::Esc));
+        assert_eq!(k(KeyCode::Up, none), Some(Key::Up));
+        assert_eq!(k(KeyCode::Left, none), Some(Key::Left));
+        let ctrl = KeyModifiers::CONTROL;
+        assert_eq!(k(KeyCode::Char('c'), ctrl), Some(Key::Interrupt));
+        assert_eq!(k(KeyCode::Char('j'), ctrl), Some(Key::Enter));
+        assert_eq!(k(KeyCode::Char('h'), ctrl), Some(Key::Backspace));
+        // Ctrl-Q is not q (quit), and a key release is no press.
+        assert_eq!(k(KeyCode::Char('q'), ctrl), None);
+        let mut release = KeyEvent::new(KeyCode::Char(' '), none);
+        release.kind = KeyEventKind::Release;
+        assert_eq!(key_of(release), None);
+    }
+
+    #[test]
+    fn frames_break_lines_with_carriage_returns() {
+        let lines = vec!["one".to_owned(), "two words here".to_owned()];
+        let f = String::from_utf8(frame(&lines, 8, 24).unwrap()).unwrap();
+        // No output processing in raw mode: a bare "\n" would not return
+        // to the first column.
+        assert!(!f.replace("\r\n", "").contains('\n'), "{f:?}");
+        // "two words here" wraps to three lines at 8 columns.
+        assert_eq!(f.matches("\r\n").count(), 3, "wrapped: {f:?}");
+        assert!(f.starts_with("\x1b[1;1H"), "{f:?}");
+        let f = String::from_utf8(frame(&lines, 80, 1).unwrap()).unwrap();
+        assert!(!f.contains("two"), "cut to the rows: {f:?}");
     }
 
     #[test]

@@ -285,7 +285,8 @@ pub fn run_live(setup: &Setup, args: &RegisterArgs) -> anyhow::Result<ExitCode> 
     )?;
     let mut noted: Vec<String> = Vec::new();
     {
-        let mut term = RawTerminal::enter().context("cannot put the terminal in raw mode")?;
+        let mut term =
+            RawTerminal::enter(&shutdown).context("cannot put the terminal in raw mode")?;
         loop {
             if shutdown.requested() {
                 break;
@@ -296,7 +297,9 @@ pub fn run_live(setup: &Setup, args: &RegisterArgs) -> anyhow::Result<ExitCode> 
             let mut lines = verify_lines(setup, &check, &tap, &noted);
             for k in keys {
                 match k {
-                    terminal::Key::Char('q') | terminal::Key::Esc => quit = true,
+                    terminal::Key::Char('q') | terminal::Key::Esc | terminal::Key::Interrupt => {
+                        quit = true
+                    }
                     terminal::Key::Char(' ') => {
                         if let Some(v) = lines.iter().find(|l| l.contains("held still")) {
                             noted.push(strip(v));

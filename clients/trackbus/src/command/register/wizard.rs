@@ -98,7 +98,8 @@ pub fn run(setup: Setup, args: &RegisterArgs) -> anyhow::Result<()> {
     let bus = join(&setup)?;
     let mut w = Wizard::new(setup, bus);
     let result = {
-        let mut term = RawTerminal::enter().context("cannot put the terminal in raw mode")?;
+        let mut term =
+            RawTerminal::enter(&shutdown).context("cannot put the terminal in raw mode")?;
         w.run(&mut term, &shutdown, args)
     };
     result?;
@@ -252,6 +253,12 @@ impl Wizard {
     // ---- keys ------------------------------------------------------------
 
     fn key(&mut self, k: Key, args: &RegisterArgs) {
+        // Ctrl-C quits at once, without asking, nothing saved (as SIGINT
+        // did before raw mode made it a key).
+        if k == Key::Interrupt {
+            self.quit = true;
+            return;
+        }
         if self.confirm_quit {
             self.confirm_quit = false;
             if matches!(k, Key::Char('y') | Key::Char('Y') | Key::Char(' ')) {
