@@ -378,6 +378,35 @@ fn wait_readable(
     })
 }
 
+/// How a pass of the receive loop reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pass {
+    /// Wait in `poll(2)` for the next report or deadline.
+    Wait,
+    /// Never wait: read everything there is now.
+    Drain,
+}
+
+/// `recv(2)` with `MSG_DONTWAIT`: a read that never blocks, on a socket
+/// that stays blocking for its writes.
+fn recv_dontwait(s: &TcpStream, buf: &mut [u8]) -> io::Result<usize> {
+    // SAFETY: `buf` is valid and writable for `buf.len()` bytes for the
+    // whole call, and the descriptor belongs to `s`, which outlives it.
+    let n = unsafe {
+        libc::recv(
+            s.as_raw_fd(),
+            buf.as_mut_ptr().cast(),
+            buf.len(),
+            libc::MSG_DONTWAIT,
+        )
+    };
+    if n < 0 {
+        Err(io::Error::last_os_error())
+    } else {
+        Ok(n as usize)
+    }
+}
+
 // ---------------------------------------------------------------- client
 
 /// A VRPN client for one device that keeps reconnecting until stopped.
@@ -486,6 +515,135 @@ impl Client {
     }
 }
 
+// ---------------------------------------------------------------- per frame
+
+/// Most sensors a [`Remote`] keeps a newest pose for; poses of further
+/// sensors are counted in [`Stats::filtered`].
+pub const REMOTE_MAX_SENSORS: usize = 256;
+
+/// The newest pose of each sensor, for [`Remote`].
+#[derive(Debug, Default)]
+struct Newest {
+    poses: Vec<PoseSample>,
+    /// Poses taken since the last [`Remote::mainloop`] began.
+    fresh: usize,
+    /// Poses of sensors beyond [`REMOTE_MAX_SENSORS`].
+    refused: u64,
+}
+
+impl Sink for Newest {
+    fn pose(&mut self, s: &PoseSample) {
+        // Poses come in order per sensor: the last one is the newest.
+        if let Some(p) = self.poses.iter_mut().find(|p| p.sensor == s.sensor) {
+            *p = *s;
+        } else if self.poses.len() < REMOTE_MAX_SENSORS {
+            self.poses.push(*s);
+        } else {
+            self.refused += 1;
+            return;
+        }
+        self.fresh += 1;
+    }
+}
+
+/// A VRPN tracker client read once per frame, as a renderer reads VRPN's
+/// `vrpn_Tracker_Remote`: [`Remote::connect`], then [`Remote::mainloop`]
+/// each frame, which reads whatever the server sent since — without
+/// waiting — and keeps the newest pose of each sensor.
+///
+/// The same protocol code as the driver's [`Client`] (handshake, UDP lob
+/// or `tcp://`, pings, clock mapping, start-up reorder, per-sensor order,
+/// validation); only the receive loop differs: `Client` waits in `poll(2)`
+/// and hands every report on as it arrives, `Remote` never waits.
+///
+/// No reconnecting: when [`Remote::mainloop`] fails, the connection is
+/// gone (its poses stay readable) and the caller connects again when it
+/// sees fit.
+#[derive(Debug)]
+pub struct Remote {
+    session: Option<Session>,
+    stats: Stats,
+    newest: Newest,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session")
+            .field("server", &self.core.cfg.address)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Remote {
+    /// Connects and exchanges cookies and descriptions; blocks for at most
+    /// the configured connect timeout (each attempt of [`Client`] takes as
+    /// long).
+    pub fn connect(cfg: &ClientConfig) -> Result<Self, SessionError> {
+        let mut stats = Stats {
+            link: Link::Connecting,
+            ..Stats::default()
+        };
+        let mut newest = Newest::default();
+        let mut session = Session::open(cfg, &mut stats, &mut newest, &Shutdown::manual())?;
+        session.begin(&mut stats, &mut newest)?;
+        stats.link = Link::Up;
+        Ok(Self {
+            session: Some(session),
+            stats,
+            newest,
+        })
+    }
+
+    /// Reads everything the server sent since the last call, without
+    /// waiting, answers its pings and pings it, and returns how many poses
+    /// were taken (0 when nothing came: not an error). After an error the
+    /// connection is closed; further calls return [`SessionError::Closed`].
+    pub fn mainloop(&mut self) -> Result<usize, SessionError> {
+        self.newest.fresh = 0;
+        let Some(session) = self.session.as_mut() else {
+            return Err(SessionError::Closed);
+        };
+        match session.pass(&mut self.stats, &mut self.newest, Pass::Drain) {
+            Ok(()) => Ok(self.newest.fresh),
+            Err(e) => {
+                // Poses held by the start-up window came before the end.
+                session.flush(&mut self.stats, &mut self.newest);
+                self.session = None;
+                self.stats.link = Link::Down;
+                if e.is_protocol() {
+                    self.stats.errors += 1;
+                }
+                self.stats.last_error = Some(error_chain(&e));
+                Err(e)
+            }
+        }
+    }
+
+    /// The newest pose of `sensor`, if one came.
+    pub fn newest(&self, sensor: u16) -> Option<&PoseSample> {
+        self.newest.poses.iter().find(|p| p.sensor == sensor)
+    }
+
+    /// The newest pose of every sensor that sent one, in order of first
+    /// arrival.
+    pub fn poses(&self) -> &[PoseSample] {
+        &self.newest.poses
+    }
+
+    /// The counters (poses of sensors beyond [`REMOTE_MAX_SENSORS`] are in
+    /// `filtered`).
+    pub fn stats(&self) -> Stats {
+        let mut s = self.stats.clone();
+        s.filtered += self.newest.refused;
+        s
+    }
+
+    /// True while connected.
+    pub fn is_up(&self) -> bool {
+        self.session.is_some()
+    }
+}
+
 /// A pose waiting for its turn (start-up reorder window).
 #[derive(Debug, Clone, Copy)]
 struct Pending {
@@ -497,8 +655,8 @@ struct Pending {
 }
 
 /// Everything about one connection except its sockets and receive buffer.
-struct Core<'c> {
-    cfg: &'c ClientConfig,
+struct Core {
+    cfg: ClientConfig,
     dispatcher: Dispatcher,
     out: Vec<u8>,
     tcp_seq: u32,
@@ -516,13 +674,18 @@ struct Core<'c> {
     staging: bool,
 }
 
-struct Session<'c> {
+struct Session {
     tcp: TcpStream,
     udp: Option<UdpSocket>,
     server_ip: IpAddr,
     rx: StreamBuffer,
     udp_buf: Box<[u8]>,
-    core: Core<'c>,
+    core: Core,
+    /// Receive-loop state: the next summary tick.
+    next_tick: u64,
+    connected_at: u64,
+    poses_at_start: u64,
+    said_silent: bool,
 }
 
 fn resolve(a: &TrackerAddress) -> Result<SocketAddrV4, SessionError> {
@@ -563,9 +726,9 @@ fn route_to(server: SocketAddrV4) -> Result<Ipv4Addr, SessionError> {
     }
 }
 
-impl<'c> Session<'c> {
+impl Session {
     fn open(
-        cfg: &'c ClientConfig,
+        cfg: &ClientConfig,
         stats: &mut Stats,
         sink: &mut impl Sink,
         shutdown: &Shutdown,
@@ -606,7 +769,7 @@ impl<'c> Session<'c> {
 
         let now = now_nanos();
         let mut core = Core {
-            cfg,
+            cfg: cfg.clone(),
             dispatcher: Dispatcher::new(&cfg.address.sender),
             out: Vec::with_capacity(1024),
             tcp_seq: 0,
@@ -650,6 +813,10 @@ impl<'c> Session<'c> {
             rx,
             udp_buf: vec![0u8; 65_536].into_boxed_slice(),
             core,
+            next_tick: now,
+            connected_at: now,
+            poses_at_start: stats.poses,
+            said_silent: false,
         };
         session.flush_out()?;
         tracing::info!(
@@ -670,94 +837,156 @@ impl<'c> Session<'c> {
         r.map_err(SessionError::io("cannot write to the server"))
     }
 
+    /// The blocking receive loop of the driver: one [`Session::pass`] after
+    /// another, each waiting in `poll(2)` until the next report or deadline.
     fn run(
         &mut self,
         stats: &mut Stats,
         sink: &mut impl Sink,
         shutdown: &Shutdown,
     ) -> Result<Infallible, SessionError> {
-        // Bytes that came with the cookie.
-        self.take_tcp_frames(now_nanos(), stats, sink)?;
-        let mut next_tick = now_nanos();
-        let connected_at = now_nanos();
-        let poses_at_start = stats.poses;
-        let mut said_silent = false;
+        self.begin(stats, sink)?;
         loop {
             if shutdown.requested() {
                 return Err(SessionError::Stopped);
             }
-            let now = now_nanos();
-            if self.core.reorder.due(now) {
-                self.core.release_held(stats, sink);
-            }
-            // One wake-up of the consumer for everything the last read delivered.
-            sink.flush();
-            if now >= self.core.next_ping {
-                self.core.queue_ping(now);
-            }
-            self.flush_out()?;
-            let stall_at = self.core.last_rx + self.core.cfg.stall_timeout_nanos;
-            // Past the stall deadline, look once more without waiting: data
-            // that is already here (say, after this process was suspended)
-            // is not a stall.
-            let stalled = now >= stall_at;
-            if now >= next_tick {
-                if !said_silent
-                    && stats.poses == poses_at_start
-                    && now.saturating_sub(connected_at) > NO_DATA_WARN_NANOS
-                {
-                    said_silent = true;
-                    self.core.warn_no_data(now.saturating_sub(connected_at));
-                }
-                sink.tick(stats);
-                next_tick = now + TICK_NANOS;
-            }
-            let mut wake = self.core.next_ping.min(stall_at).min(next_tick);
-            if let Some(d) = self.core.reorder.deadline() {
-                wake = wake.min(d);
-            }
-            let timeout = if stalled { 0 } else { wake.saturating_sub(now) };
-            let ready = wait_readable(&self.tcp, self.udp.as_ref(), timeout)
-                .map_err(SessionError::io("poll failed"))?;
-            if stalled && !ready.tcp && !ready.udp {
-                return Err(SessionError::Stalled {
-                    ms: self.core.cfg.stall_timeout_nanos / MS,
-                });
-            }
-            // TCP first: in UDP mode it carries the older reports.
-            if ready.tcp {
-                self.read_tcp(stats, sink)?;
-            }
-            if ready.udp {
-                self.read_udp(stats, sink)?;
-            }
+            self.pass(stats, sink, Pass::Wait)?;
         }
     }
 
-    fn read_tcp(&mut self, stats: &mut Stats, sink: &mut impl Sink) -> Result<(), SessionError> {
-        let n = match self.tcp.read(self.rx.spare()) {
-            Ok(0) => {
-                self.rx.finish().map_err(|source| SessionError::Frame {
-                    channel: "TCP",
-                    source,
-                })?;
-                return Err(SessionError::Closed);
-            }
-            Ok(n) => n,
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted
-                ) =>
+    /// Start of the receive loop: the bytes that came with the cookie.
+    fn begin(&mut self, stats: &mut Stats, sink: &mut impl Sink) -> Result<(), SessionError> {
+        self.take_tcp_frames(now_nanos(), stats, sink)?;
+        let now = now_nanos();
+        self.next_tick = now;
+        self.connected_at = now;
+        self.poses_at_start = stats.poses;
+        self.said_silent = false;
+        Ok(())
+    }
+
+    /// One pass of the receive loop: due releases, pings and ticks, then
+    /// the sockets. [`Pass::Wait`] waits in `poll(2)` until a socket is
+    /// readable or the next deadline and reads what `poll` reported (one
+    /// datagram); [`Pass::Drain`] never waits: it reads everything the
+    /// sockets hold now (what a per-frame `mainloop()` does).
+    fn pass(
+        &mut self,
+        stats: &mut Stats,
+        sink: &mut impl Sink,
+        how: Pass,
+    ) -> Result<(), SessionError> {
+        let now = now_nanos();
+        if self.core.reorder.due(now) {
+            self.core.release_held(stats, sink);
+        }
+        // One wake-up of the consumer for everything the last read delivered.
+        sink.flush();
+        if now >= self.core.next_ping {
+            self.core.queue_ping(now);
+        }
+        self.flush_out()?;
+        let stall_at = self.core.last_rx + self.core.cfg.stall_timeout_nanos;
+        // Past the stall deadline, look once more without waiting: data
+        // that is already here (say, after this process was suspended)
+        // is not a stall.
+        let stalled = now >= stall_at;
+        if now >= self.next_tick {
+            if !self.said_silent
+                && stats.poses == self.poses_at_start
+                && now.saturating_sub(self.connected_at) > NO_DATA_WARN_NANOS
             {
-                return Ok(());
+                self.said_silent = true;
+                self.core
+                    .warn_no_data(now.saturating_sub(self.connected_at));
             }
-            Err(e) => return Err(SessionError::io("cannot read from the server")(e)),
+            sink.tick(stats);
+            self.next_tick = now + TICK_NANOS;
+        }
+        let got = match how {
+            Pass::Wait => {
+                let mut wake = self.core.next_ping.min(stall_at).min(self.next_tick);
+                if let Some(d) = self.core.reorder.deadline() {
+                    wake = wake.min(d);
+                }
+                let timeout = if stalled { 0 } else { wake.saturating_sub(now) };
+                let ready = wait_readable(&self.tcp, self.udp.as_ref(), timeout)
+                    .map_err(SessionError::io("poll failed"))?;
+                // TCP first: in UDP mode it carries the older reports.
+                if ready.tcp {
+                    self.read_tcp(stats, sink, false)?;
+                }
+                if ready.udp {
+                    self.read_udp(stats, sink, false)?;
+                }
+                ready.tcp || ready.udp
+            }
+            Pass::Drain => {
+                let tcp = self.read_tcp(stats, sink, true)?;
+                let udp = self.read_udp(stats, sink, true)?;
+                if self.core.reorder.due(now_nanos()) {
+                    self.core.release_held(stats, sink);
+                }
+                sink.flush();
+                self.flush_out()?;
+                tcp || udp
+            }
         };
-        let t_read = now_nanos();
-        self.rx.commit(n);
-        self.core.last_rx = t_read;
-        self.take_tcp_frames(t_read, stats, sink)
+        if stalled && !got {
+            return Err(SessionError::Stalled {
+                ms: self.core.cfg.stall_timeout_nanos / MS,
+            });
+        }
+        Ok(())
+    }
+
+    /// Reads the TCP connection once; `drain`: without waiting (the
+    /// socket stays blocking for writes), again while a read filled the
+    /// buffer. True if bytes came.
+    fn read_tcp(
+        &mut self,
+        stats: &mut Stats,
+        sink: &mut impl Sink,
+        drain: bool,
+    ) -> Result<bool, SessionError> {
+        let mut got = false;
+        loop {
+            let spare = self.rx.spare();
+            let room = spare.len();
+            let r = if drain {
+                recv_dontwait(&self.tcp, spare)
+            } else {
+                self.tcp.read(spare)
+            };
+            let n = match r {
+                Ok(0) => {
+                    self.rx.finish().map_err(|source| SessionError::Frame {
+                        channel: "TCP",
+                        source,
+                    })?;
+                    return Err(SessionError::Closed);
+                }
+                Ok(n) => n,
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted
+                    ) =>
+                {
+                    return Ok(got);
+                }
+                Err(e) => return Err(SessionError::io("cannot read from the server")(e)),
+            };
+            got = true;
+            let t_read = now_nanos();
+            self.rx.commit(n);
+            self.core.last_rx = t_read;
+            self.take_tcp_frames(t_read, stats, sink)?;
+            // A read that left room took everything there was.
+            if !drain || n < room {
+                return Ok(true);
+            }
+        }
     }
 
     fn take_tcp_frames(
@@ -783,7 +1012,29 @@ impl<'c> Session<'c> {
         self.flush_out()
     }
 
-    fn read_udp(&mut self, stats: &mut Stats, sink: &mut impl Sink) -> Result<(), SessionError> {
+    /// Reads one datagram (`drain`: every datagram queued, until the
+    /// socket has none). True if a datagram of the server came.
+    fn read_udp(
+        &mut self,
+        stats: &mut Stats,
+        sink: &mut impl Sink,
+        drain: bool,
+    ) -> Result<bool, SessionError> {
+        let mut got = false;
+        loop {
+            if !self.read_datagram(stats, sink, &mut got)? || !drain {
+                return Ok(got);
+            }
+        }
+    }
+
+    /// One datagram; false when there was none to read.
+    fn read_datagram(
+        &mut self,
+        stats: &mut Stats,
+        sink: &mut impl Sink,
+        got: &mut bool,
+    ) -> Result<bool, SessionError> {
         let Self {
             udp: Some(udp),
             udp_buf,
@@ -792,10 +1043,11 @@ impl<'c> Session<'c> {
             ..
         } = self
         else {
-            return Ok(());
+            return Ok(false);
         };
-        // One datagram per wake-up: poll says when there is another, and a
-        // second recv would cost a syscall that fails with EAGAIN at 1 kHz.
+        // Waiting with poll: one datagram per wake-up (poll says when there
+        // is another, and a second recv would cost a syscall that fails
+        // with EAGAIN at 1 kHz).
         let (n, from) = match udp.recv_from(udp_buf) {
             Ok(x) => x,
             Err(e)
@@ -806,15 +1058,16 @@ impl<'c> Session<'c> {
                         | io::ErrorKind::ConnectionRefused
                 ) =>
             {
-                return Ok(());
+                return Ok(false);
             }
             Err(e) => return Err(SessionError::io("cannot read the UDP socket")(e)),
         };
         let t_read = now_nanos();
         if from.ip() != *server_ip {
             stats.foreign_datagrams += 1;
-            return Ok(());
+            return Ok(true);
         }
+        *got = true;
         core.last_rx = t_read;
         core.staging = true;
         let mut result = Ok(());
@@ -835,7 +1088,8 @@ impl<'c> Session<'c> {
             return Err(e);
         }
         core.commit_staged(stats, sink);
-        self.flush_out()
+        self.flush_out()?;
+        Ok(true)
     }
 
     /// Publishes poses still held by the reorder window (they are good:
@@ -1002,7 +1256,7 @@ fn valid_pose(p: &Pose6) -> bool {
     (n2.sqrt() - 1.0).abs() <= UNIT_QUATERNION_TOLERANCE
 }
 
-impl Core<'_> {
+impl Core {
     /// Connected for `for_nanos` and not one report of the wanted device:
     /// the reason, once per connection, as a warning (the launcher's screen
     /// and `trackbus status` show a driver's last warning).
@@ -1042,7 +1296,8 @@ impl Core<'_> {
     /// Sender and type descriptions of this client, as every VRPN peer sends.
     fn describe_ourselves(&mut self) {
         let t = Timeval::now();
-        let senders = [CONTROL_SENDER, self.cfg.address.sender.as_str()];
+        let device = self.cfg.address.sender.clone();
+        let senders = [CONTROL_SENDER, device.as_str()];
         for (id, name) in senders.iter().enumerate() {
             let seq = self.next_seq();
             codec::encode_description(&mut self.out, t, SENDER_DESCRIPTION, id as i32, name, seq);

@@ -6,10 +6,12 @@
 //! - [`codec`]: the wire format, pure (cookie, framing, system messages,
 //!   tracker reports, the server's id → name map);
 //! - [`timing`]: server clock → host clock, start-up ordering, per-sensor order;
-//! - [`connection`]: sockets, handshake, receive loop, pings, reconnects.
+//! - [`connection`]: sockets, handshake, receive loop, pings, reconnects;
+//!   [`Remote`], the same client read once per frame (`mainloop()`, never
+//!   waits) for a renderer.
 
 pub mod codec;
 pub mod connection;
 pub mod timing;
 
-pub use connection::{Client, ClientConfig, Link, PoseSample, Sink, Stats};
+pub use connection::{Client, ClientConfig, Link, PoseSample, Remote, SessionError, Sink, Stats};
