@@ -342,11 +342,28 @@ fn bind_pair(listen: Ipv4Addr, port: u16) -> Result<(TcpListener, UdpSocket), Se
 impl Server {
     /// Opens the sockets and starts every thread.
     pub fn start(cfg: ServerConfig, shutdown: &Shutdown) -> Result<Self, ServerError> {
+        Self::start_with(cfg, shutdown, true)
+    }
+
+    /// The server without its bus threads: the network side only, for a
+    /// source of poses other than the bus, which offers each pose with a
+    /// [`PoseFeed`] per sensor (the benchmark's synthetic tracker does).
+    /// `cfg.bus` is not read.
+    pub fn start_fed(cfg: ServerConfig, shutdown: &Shutdown) -> Result<Self, ServerError> {
+        Self::start_with(cfg, shutdown, false)
+    }
+
+    fn start_with(cfg: ServerConfig, shutdown: &Shutdown, bus: bool) -> Result<Self, ServerError> {
         let (tcp, udp) = bind_pair(cfg.listen, cfg.port)?;
         let port = tcp.local_addr().map(|a| a.port()).unwrap_or(cfg.port);
         let hub = Arc::new(Hub::new(cfg));
         let mut threads = Vec::new();
-        for (ti, tr) in hub.cfg.trackers.iter().enumerate() {
+        let bus_trackers = if bus {
+            hub.cfg.trackers.as_slice()
+        } else {
+            &[]
+        };
+        for (ti, tr) in bus_trackers.iter().enumerate() {
             for (si, target) in tr.sensors.iter().enumerate() {
                 let (hub, sd, target) = (hub.clone(), shutdown.clone(), target.clone());
                 let sender = ti as i32 + 1;
@@ -448,31 +465,58 @@ fn bus_thread(
     shutdown: &Shutdown,
 ) -> Result<(), ServerError> {
     let bus = Bus::open_as(&hub.cfg.bus, "vrpn-serve")?;
-    let mut wall = WallClock::new();
-    let mut seq = 0u32;
-    let velocity = hub.cfg.velocity;
+    let mut feed = PoseFeed::new(sender, sensor);
     feed::follow(&bus, target, shutdown, |r| {
         if !feed::usable(r, true) {
             hub.stats.not_fresh.fetch_add(1, Relaxed);
             return;
         }
-        wall.refresh(r.t_read_nanos);
+        feed.offer(hub, r);
+    })?;
+    Ok(())
+}
+
+/// What the server does with each pose of one sensor: its `Pos_Quat` (and
+/// `Velocity`) frames encoded once, stamped with the measurement time in
+/// wall-clock time, and offered to every client.
+#[derive(Debug)]
+pub struct PoseFeed {
+    wall: WallClock,
+    seq: u32,
+    sender: i32,
+    sensor: u32,
+}
+
+impl PoseFeed {
+    /// The feed of `sensor` of tracker `sender` (1 for the first tracker
+    /// of [`ServerConfig::trackers`]).
+    pub fn new(sender: i32, sensor: u32) -> Self {
+        Self {
+            wall: WallClock::new(),
+            seq: 0,
+            sender,
+            sensor,
+        }
+    }
+
+    /// Offers `r` to every client of `hub`; never blocks.
+    pub fn offer(&mut self, hub: &Hub, r: &PoseReading) {
+        self.wall.refresh(r.t_read_nanos);
         let mut out = Vec::with_capacity(184);
         // VRPN reports carry the measurement time in wall-clock time.
         encode_pose(
             &mut out,
-            wall.timeval(r.header.t_sample_nanos),
-            sender,
-            sensor,
-            seq,
+            self.wall.timeval(r.header.t_sample_nanos),
+            self.sender,
+            self.sensor,
+            self.seq,
             r,
-            velocity,
+            hub.cfg.velocity,
         );
-        seq = seq.wrapping_add(2);
+        self.seq = self.seq.wrapping_add(2);
         hub.stats.poses.fetch_add(1, Relaxed);
         hub.broadcast(out.into());
-    })?;
-    Ok(())
+    }
 }
 
 // ---------------------------------------------------------------- network side

@@ -146,6 +146,10 @@ enum Role {
     /// (internal) a pose sender on a plain UDP socket at `rate` Hz, until stopped
     #[command(hide = true)]
     UdpPoses { to: String, rate: f64 },
+    /// (internal) the VRPN server output serving a synthetic tracker
+    /// `Tracker0` (one sensor) at `rate` Hz on 127.0.0.1:`port`, until stopped
+    #[command(hide = true)]
+    VrpnPoses { port: u16, rate: f64 },
 }
 
 fn main() -> Result<()> {
@@ -200,6 +204,7 @@ fn main() -> Result<()> {
             frames,
         }) => frame_reader(&mode, &at, &target, frames),
         Some(Role::UdpPoses { to, rate }) => udp_poses(&to, rate),
+        Some(Role::VrpnPoses { port, rate }) => vrpn_poses(port, rate),
     }
 }
 
@@ -698,6 +703,9 @@ enum Fetcher {
         _node: Node<ipc::Service>,
         last: Option<u64>,
     },
+    /// The VRPN input driver's client, per frame: one `mainloop()` reads
+    /// whatever came and keeps the newest pose of sensor 0.
+    Vrpn(Box<trackbus_vrpn::Remote>),
 }
 
 impl Fetcher {
@@ -735,6 +743,17 @@ impl Fetcher {
                 }
                 last.map(|t| (t, now_nanos()))
             }
+            Fetcher::Vrpn(remote) => {
+                if let Err(e) = remote.mainloop() {
+                    eprintln!("trackbus-bench: VRPN client: {e}");
+                }
+                // The report's time stamp is the sender's sample time on
+                // CLOCK_REALTIME (VRPN carries wall time, µs): the age is
+                // read against the same clock of this machine.
+                let p = remote.newest(0)?;
+                std::hint::black_box(p.pose);
+                Some((p.stamps.t_device_nanos, realtime_nanos()))
+            }
         }
     }
 }
@@ -760,6 +779,13 @@ fn frame_reader(mode: &str, at: &str, target: &str, frames: u64) -> Result<()> {
             }
         }
         "line" => Fetcher::Line(vec![1; 4 * 4096]),
+        "vrpn" => {
+            let mut o = trackbus_support::lab::VrpnOptions::new(at);
+            // The bench's reader never misses a frame's mainloop() for long.
+            o.connect_timeout_ms = 10_000;
+            let cfg = trackbus_vrpn::ClientConfig::from_options(&o)?;
+            Fetcher::Vrpn(Box::new(trackbus_vrpn::Remote::connect(&cfg)?))
+        }
         "iox" => {
             let node = bus_node(at)?;
             let name = BusName::new(at)?.pose_service(&Name::new(target)?)?;
@@ -859,6 +885,65 @@ fn frame_reader(mode: &str, at: &str, target: &str, frames: u64) -> Result<()> {
         f50.n, f50.p50, f50.p99, h.p50, a.p50, a.p99, s0.p50, s1.p50, s1.p99, s2.p50
     );
     Ok(())
+}
+
+/// Nanoseconds of CLOCK_REALTIME, the clock of VRPN's time stamps.
+fn realtime_nanos() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_REALTIME always exists.
+    unsafe { libc::clock_gettime(libc::CLOCK_REALTIME, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// The project's VRPN server (`trackbus vrpn-serve`'s network side and
+/// per-pose encoding) fed by a synthetic tracker instead of the bus: a pose
+/// stamped when it is made, at `rate` Hz, as the UDP sender does.
+fn vrpn_poses(port: u16, rate: f64) -> Result<()> {
+    use trackbus_outputs::vrpn_server::{PoseFeed, Server, ServerConfig, Tracker};
+    let cfg = ServerConfig {
+        bus: String::new(),
+        listen: std::net::Ipv4Addr::LOCALHOST,
+        port,
+        trackers: vec![Tracker {
+            name: "Tracker0".into(),
+            sensors: vec!["t0".into()],
+        }],
+        max_clients: 4,
+        queue_len: 64,
+        handshake_timeout: Duration::from_secs(5),
+        stall_timeout: Duration::from_secs(5),
+        // `trackbus vrpn-serve`'s default: a Velocity report after each pose.
+        velocity: true,
+    };
+    let shutdown = Shutdown::manual();
+    let server = Server::start_fed(cfg, &shutdown)?;
+    let mut feed = PoseFeed::new(1, 0);
+    let mut pose = Pose::empty(Name::new("t0")?);
+    pose.pos_m = [0.1, 1.6, -0.2];
+    let start = Instant::now();
+    let mut i = 0u64;
+    loop {
+        i += 1;
+        pace(start, i, rate);
+        // Stamped when the sample is taken, as the sim driver does.
+        let t = now_nanos();
+        pose.pos_m[0] = (i % 1000) as f64 * 1e-3;
+        let header = PoseHeader {
+            seq: i,
+            t_sample_nanos: t,
+            t_read_nanos: t,
+            ..PoseHeader::default()
+        };
+        let r = trackbus_client::PoseReading {
+            pose,
+            header,
+            t_read_nanos: t,
+        };
+        feed.offer(&server.hub, &r);
+    }
 }
 
 fn udp_poses(to: &str, rate: f64) -> Result<()> {
@@ -1391,7 +1476,55 @@ fn run_frames(me: &Me, dir: &Path, args: &Args, pid: u32) -> Result<Vec<FrameRun
         syscalls_per_frame: 0.0,
         cpu: Vec::new(),
     });
+    runs.extend(run_frames_vrpn(me, dir, args, pid)?);
     Ok(runs)
+}
+
+/// (f), VRPN: the VRPN input driver's client read per frame with
+/// `mainloop()`, against the project's VRPN server serving a synthetic
+/// tracker at 1 kHz, in VRPN's default UDP mode and in `tcp://` mode.
+fn run_frames_vrpn(me: &Me, dir: &Path, args: &Args, pid: u32) -> Result<Vec<FrameRun>> {
+    let frames = args.frames.to_string();
+    let strace_frames = 300u64;
+    let port = 43000 + (pid % 1000) as u16 * 2;
+    let sender = me.spawn(&["vrpn-poses".into(), port.to_string(), "1000".into()])?;
+    let result = (|| -> Result<Vec<FrameRun>> {
+        let mut runs = Vec::new();
+        let modes: [(&'static str, String); 2] = [
+            (
+                "VRPN client `mainloop()`, UDP",
+                format!("Tracker0@127.0.0.1:{port}"),
+            ),
+            (
+                "VRPN client `mainloop()`, TCP",
+                format!("Tracker0@tcp://127.0.0.1:{port}"),
+            ),
+        ];
+        for (label, at) in modes {
+            let reader = |n: &str| {
+                vec![
+                    "frame".into(),
+                    "vrpn".into(),
+                    at.clone(),
+                    "-".into(),
+                    n.into(),
+                ]
+            };
+            let chain = vec![(sender.id(), "server".to_owned())];
+            let (figures, cpu) = frame_pass(me, &reader(&frames), &chain)?;
+            let sys =
+                syscalls_per_frame(me, dir, &reader(&strace_frames.to_string()), strace_frames)?;
+            runs.push(FrameRun {
+                label,
+                figures,
+                syscalls_per_frame: sys,
+                cpu,
+            });
+        }
+        Ok(runs)
+    })();
+    stop(sender);
+    result
 }
 
 fn print_frames(runs: &[FrameRun], frames: u64) {
@@ -1416,7 +1549,7 @@ fn print_frames(runs: &[FrameRun], frames: u64) {
             parts.join(", ")
         );
     }
-    if let [tb, udp, iox, floor] = runs {
+    if let [tb, udp, iox, floor, ..] = runs {
         let sup = tb
             .cpu
             .iter()
@@ -1436,6 +1569,25 @@ fn print_frames(runs: &[FrameRun], frames: u64) {
             tb.get("fetch_p50") as f64 / floor.get("fetch_p50").max(1) as f64,
             tb.get("age_p50") as f64 / udp.get("age_p50").max(1) as f64,
             tb.get("age_p99") as f64 / udp.get("age_p99").max(1) as f64,
+        );
+    }
+}
+
+/// The same run's VRPN client against trackbus and the UDP drain.
+fn print_frames_vrpn(runs: &[FrameRun]) {
+    let (Some(tb), Some(udp)) = (runs.first(), runs.get(1)) else {
+        return;
+    };
+    let ratio = |a: u64, b: u64| a as f64 / b.max(1) as f64;
+    for v in runs.iter().filter(|r| r.label.starts_with("VRPN")) {
+        println!(
+            "\n{} / trackbus, same run: fetch p50 **{:.1}×**, p99 {:.1}×; pose age trackbus / VRPN: p50 **{:.3}**, p99 **{:.3}**; VRPN / UDP drain fetch p50 {:.2}×.",
+            v.label,
+            ratio(v.get("fetch_p50"), tb.get("fetch_p50")),
+            ratio(v.get("fetch_p99"), tb.get("fetch_p99")),
+            ratio(tb.get("age_p50"), v.get("age_p50")),
+            ratio(tb.get("age_p99"), v.get("age_p99")),
+            ratio(v.get("fetch_p50"), udp.get("fetch_p50")),
         );
     }
 }
@@ -1460,6 +1612,7 @@ fn run_all(args: &Args) -> Result<()> {
         let runs = run_frames(&me, &dir, args, pid)?;
         let _ = std::fs::remove_dir_all(&dir);
         print_frames(&runs, args.frames);
+        print_frames_vrpn(&runs);
         return Ok(());
     }
     let mut rows = Vec::new();
@@ -1554,5 +1707,6 @@ fn run_all(args: &Args) -> Result<()> {
         }
     }
     print_frames(&frame_runs, args.frames);
+    print_frames_vrpn(&frame_runs);
     Ok(())
 }
