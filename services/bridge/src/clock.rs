@@ -112,6 +112,114 @@ impl ClockFilter {
     }
 }
 
+/// The clock requests this bridge sent and that may still be answered.
+///
+/// A request carries a random nonce, not `t1`: `t1` stays here, so a reply
+/// is an exchange only if it echoes the nonce of a request still
+/// outstanding, and then with the `t1` this bridge took, never one the
+/// reply claims. A request goes to every peer, so each peer domain may
+/// answer it once (at most `max_answers` domains); a second answer of the
+/// same domain (a replay), an answer to a request that expired, and one
+/// whose nonce was never sent (forged) match nothing and are counted in
+/// [`Pending::unmatched`]. At most `capacity` requests are kept (the oldest
+/// is forgotten first) and none longer than `max_age_nanos`.
+#[derive(Debug, Clone)]
+pub struct Pending {
+    out: VecDeque<Outstanding>,
+    capacity: usize,
+    max_answers: usize,
+    max_age_nanos: u64,
+    /// Replies that matched no outstanding request, dropped.
+    pub unmatched: u64,
+    /// Requests forgotten with no answer at all.
+    pub unanswered: u64,
+}
+
+#[derive(Debug, Clone)]
+struct Outstanding {
+    nonce: u64,
+    t1: u64,
+    answered: Vec<u32>,
+}
+
+impl Pending {
+    /// Room for `capacity` outstanding requests of at most `max_age_nanos`,
+    /// each answered by at most `max_answers` peer domains.
+    pub fn new(capacity: usize, max_answers: usize, max_age_nanos: u64) -> Self {
+        Self {
+            out: VecDeque::with_capacity(capacity.max(1)),
+            capacity: capacity.max(1),
+            max_answers,
+            max_age_nanos,
+            unmatched: 0,
+            unanswered: 0,
+        }
+    }
+
+    fn forget_front(&mut self) {
+        if let Some(o) = self.out.pop_front()
+            && o.answered.is_empty()
+        {
+            self.unanswered += 1;
+        }
+    }
+
+    /// Forgets the requests older than the maximum age at `now`.
+    pub fn expire(&mut self, now: u64) {
+        while self
+            .out
+            .front()
+            .is_some_and(|o| now.saturating_sub(o.t1) > self.max_age_nanos)
+        {
+            self.forget_front();
+        }
+    }
+
+    /// Records the request with `nonce` sent at local time `t1`.
+    pub fn sent(&mut self, nonce: u64, t1: u64) {
+        self.expire(t1);
+        if self.out.len() == self.capacity {
+            self.forget_front();
+        }
+        self.out.push_back(Outstanding {
+            nonce,
+            t1,
+            answered: Vec::new(),
+        });
+    }
+
+    /// Requests outstanding.
+    pub fn len(&self) -> usize {
+        self.out.len()
+    }
+
+    /// Whether no request is outstanding.
+    pub fn is_empty(&self) -> bool {
+        self.out.is_empty()
+    }
+
+    /// The `t1` of the request `nonce` as answered by peer `domain` at
+    /// local time `t4`; `None` (counted) when the reply matches no
+    /// outstanding request or this domain answered it already.
+    pub fn answer(&mut self, nonce: u64, domain: u32, t4: u64) -> Option<u64> {
+        self.expire(t4);
+        let max_answers = self.max_answers;
+        let found = self
+            .out
+            .iter_mut()
+            .find(|o| o.nonce == nonce)
+            .filter(|o| !o.answered.contains(&domain) && o.answered.len() < max_answers)
+            .map(|o| {
+                o.answered.push(domain);
+                o.t1
+            });
+        if found.is_none() {
+            self.unmatched += 1;
+        }
+        found
+    }
+}
+
 /// A peer stamp `remote` in the local clock, for offset `offset_nanos`
 /// (peer − local); 0 (an unset stamp) stays 0.
 pub fn to_local(remote: u64, offset_nanos: i64) -> u64 {
@@ -178,6 +286,34 @@ mod tests {
         assert_eq!(Exchange::of(10, 5, 6, 9), None);
         // Peer held it longer than the whole round trip.
         assert_eq!(Exchange::of(10, 100, 200, 20), None);
+    }
+
+    #[test]
+    fn only_replies_to_outstanding_requests_are_exchanges() {
+        let mut p = Pending::new(4, 2, 1_000);
+        p.sent(11, 100);
+        // Forged: a nonce never sent.
+        assert_eq!(p.answer(12, 7, 150), None);
+        // Genuine: the t1 kept here, whatever the reply says.
+        assert_eq!(p.answer(11, 7, 150), Some(100));
+        // Replayed: the same domain again.
+        assert_eq!(p.answer(11, 7, 160), None);
+        // A second peer answers the same request; a third is one too many.
+        assert_eq!(p.answer(11, 8, 170), Some(100));
+        assert_eq!(p.answer(11, 9, 170), None);
+        assert_eq!(p.unmatched, 3);
+        // Too late: the request expired.
+        p.sent(21, 2_000);
+        assert_eq!(p.answer(21, 7, 3_001), None);
+        assert!(p.is_empty());
+        assert_eq!((p.unmatched, p.unanswered), (4, 1));
+        // Bounded: the oldest request is forgotten first.
+        for n in 0..10 {
+            p.sent(100 + n, 5_000 + n);
+        }
+        assert_eq!(p.len(), 4);
+        assert_eq!(p.answer(100, 7, 5_010), None);
+        assert_eq!(p.answer(109, 7, 5_010), Some(5_009));
     }
 
     #[test]

@@ -20,6 +20,11 @@
 //! Everything that arrives is untrusted: a message that is not exactly one
 //! well-formed message is counted as malformed and dropped, one with
 //! implausible contents is counted as refused and dropped ([`wire`]).
+//! What a bridge keeps per peer or per name is bounded (docs/bridge.md,
+//! Security): at most [`run::MAX_PEERS`] peers, each only after a clock
+//! exchange this bridge started (replies are matched to its requests by
+//! nonce, [`clock::Pending`]), and at most [`run::MAX_IMPORTED_TARGETS`]
+//! imported target names.
 
 pub mod clock;
 pub mod run;

@@ -15,13 +15,13 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use trackbus_schema::{
     BRIDGE_ROLE_RENDER, BRIDGE_ROLE_TRACKING, BRIDGED_EXPORTING, BRIDGED_IMPORTING,
     BRIDGED_REFUSED, BRIDGED_WAITING, BridgeStatus, BridgedTarget, BusName, BusStatus, ClockDomain,
-    MAX_BRIDGE_PEERS, MAX_BRIDGE_TARGETS, Name, PeerClock, Pose, PoseHeader, PoseSlot, PoseState,
-    RawHeader, RawSample, UNIT_QUATERNION_TOLERANCE, now_nanos, slot,
+    MAX_BRIDGE_PEERS, MAX_BRIDGE_TARGETS, MAX_TARGETS, Name, PeerClock, Pose, PoseHeader, PoseSlot,
+    PoseState, RawHeader, RawSample, UNIT_QUATERNION_TOLERANCE, now_nanos, slot,
 };
 use trackbus_support::{Shutdown, join};
 use zenoh::Wait;
 
-use crate::clock::{ClockFilter, Estimate, Exchange, to_local};
+use crate::clock::{ClockFilter, Estimate, Exchange, Pending, to_local};
 use crate::wire::{self, Header, Kind};
 
 /// Which side of the link this bridge is.
@@ -114,9 +114,26 @@ fn bus_err(service: &ServiceName, e: impl std::fmt::Debug) -> BridgeError {
     }
 }
 
+/// Most peers (other bridges) a bridge keeps a clock for: as many as its
+/// status shows. A clock domain is only a number in a message's header, so
+/// any host can make up fresh ones; a peer is kept only after a genuine
+/// clock exchange with it, and once all are taken further domains are
+/// counted (`peers_dropped`) and dropped.
+pub const MAX_PEERS: usize = MAX_BRIDGE_PEERS;
+/// A peer silent this long (no message of its domain) is forgotten when a
+/// new one needs its place (`peers_expired`): as old as the clock window.
+pub const PEER_EXPIRY_NANOS: u64 = CLOCK_MAX_AGE_NANOS;
+/// Most target names a render node's bridge handles (imports, or keeps
+/// trying to): as many as a fusion service has (`MAX_TARGETS`). Poses of
+/// further names are counted (`targets_dropped`) and dropped.
+pub const MAX_IMPORTED_TARGETS: usize = MAX_TARGETS;
 /// A peer silent this long is forgotten as the origin of a target, so
 /// another may take over.
 const ORIGIN_TIMEOUT_NANOS: u64 = 1_000_000_000;
+/// Clock requests kept for their replies (a request is answered within
+/// the query timeout, one clock period: normally one or two are
+/// outstanding).
+const MAX_PENDING_CLOCK_REQUESTS: usize = 16;
 /// Exchanges the clock filter keeps.
 const CLOCK_WINDOW: usize = 32;
 /// The clock filter forgets exchanges older than this.
@@ -133,7 +150,7 @@ const MAX_POSITION_M: f64 = 10_000.0;
 const MAX_STALE_AFTER_NANOS: u64 = 60_000_000_000;
 
 /// What every thread counts, and the peers' clocks.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct State {
     received: u64,
     sent: u64,
@@ -148,6 +165,18 @@ struct State {
     lost_local: u64,
     peers: HashMap<u32, Peer>,
     targets: Vec<BridgedTarget>,
+    /// Clock requests that may still be answered.
+    pending: Pending,
+    /// New clock domains dropped: all [`MAX_PEERS`] were live.
+    peers_dropped: u64,
+    /// Peers forgotten after [`PEER_EXPIRY_NANOS`] of silence.
+    peers_expired: u64,
+    /// Poses of new target names dropped: [`MAX_IMPORTED_TARGETS`] handled.
+    targets_dropped: u64,
+    /// The newest such name, for the log.
+    target_dropped: Name,
+    /// Target claims whose services could not be made (tried again).
+    claim_errors: u64,
 }
 
 #[derive(Debug)]
@@ -160,6 +189,39 @@ struct Peer {
 }
 
 impl State {
+    /// Nothing counted yet; clock requests are answered within
+    /// `clock_timeout` or forgotten.
+    fn new(clock_timeout: Duration) -> Self {
+        Self {
+            received: 0,
+            sent: 0,
+            malformed: 0,
+            refused: 0,
+            unsynced: 0,
+            publish_errors: 0,
+            raw_in: 0,
+            raw_out: 0,
+            lost_network: 0,
+            lost_stream: 0,
+            lost_local: 0,
+            peers: HashMap::new(),
+            targets: Vec::new(),
+            peers_dropped: 0,
+            peers_expired: 0,
+            targets_dropped: 0,
+            target_dropped: Name::EMPTY,
+            claim_errors: 0,
+            pending: Pending::new(
+                MAX_PENDING_CLOCK_REQUESTS,
+                MAX_BRIDGE_PEERS,
+                // Twice zenoh's timeout: zenoh drops later replies itself.
+                u64::try_from(clock_timeout.as_nanos())
+                    .unwrap_or(u64::MAX)
+                    .saturating_mul(2),
+            ),
+        }
+    }
+
     fn target(&mut self, name: Name) -> Option<&mut BridgedTarget> {
         if let Some(i) = self.targets.iter().position(|t| t.target == name) {
             return self.targets.get_mut(i);
@@ -181,7 +243,87 @@ impl State {
             .map(|e| e.offset_nanos)
     }
 
-    fn seen(&mut self, domain: u32, session: u64, now: u64) {
+    /// A clock reply that arrived at `t4` (this host's clock as the network
+    /// sees it; `now`: the bus clock).
+    fn clock_reply(&mut self, own: u32, h: &Header, body: &[u8], t4: u64, now: u64) {
+        if h.kind != Kind::ClockReply {
+            self.refused += 1;
+            return;
+        }
+        if h.domain == own {
+            // Our own responder (a second bridge of this host name).
+            return;
+        }
+        let ([nonce, t2, t3], host) = wire::clock_reply_body(body);
+        // A domain is its host name's: a reply cannot speak for another.
+        if !host.is_valid() || ClockDomain::of_host(host.as_str()).0 != h.domain {
+            self.refused += 1;
+            return;
+        }
+        // Only an answer to a request of ours, with our own t1.
+        let Some(t1) = self.pending.answer(nonce, h.domain, t4) else {
+            self.refused += 1;
+            if self.pending.unmatched == 1 {
+                tracing::warn!(
+                    host = %host,
+                    "a clock reply matching no request was dropped (forged, replayed or late; counted as clock_unmatched)"
+                );
+            }
+            return;
+        };
+        let Some(e) = Exchange::of(t1, t2, t3, t4) else {
+            self.refused += 1;
+            return;
+        };
+        let Some(p) = self.admit(h.domain, h.session, now) else {
+            return;
+        };
+        p.host = host;
+        p.filter.add(e);
+        p.estimate = p.filter.estimate(e.t_local_nanos);
+    }
+
+    /// A message of `domain` arrived at `now`: a known peer is updated;
+    /// `false` for a domain with no clock exchange yet — nothing is made
+    /// for it, so made-up domains cost no memory (their messages are
+    /// `unsynced`).
+    fn seen(&mut self, domain: u32, session: u64, now: u64) -> bool {
+        match self.peers.get_mut(&domain) {
+            Some(p) => {
+                p.session = session;
+                p.t_last = now;
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// The peer of `domain` after a genuine clock exchange at `now`, made if
+    /// new: when all [`MAX_PEERS`] are taken, peers silent for
+    /// [`PEER_EXPIRY_NANOS`] are forgotten first; if all are live, the new
+    /// domain is counted and dropped.
+    fn admit(&mut self, domain: u32, session: u64, now: u64) -> Option<&mut Peer> {
+        if !self.peers.contains_key(&domain) && self.peers.len() >= MAX_PEERS {
+            let before = self.peers.len();
+            self.peers
+                .retain(|_, p| now.saturating_sub(p.t_last) <= PEER_EXPIRY_NANOS);
+            let expired = before - self.peers.len();
+            if expired > 0 {
+                self.peers_expired += expired as u64;
+                tracing::info!(expired, "silent peers forgotten");
+            }
+            if self.peers.len() >= MAX_PEERS {
+                self.peers_dropped += 1;
+                self.refused += 1;
+                if self.peers_dropped == 1 {
+                    tracing::warn!(
+                        domain = format_args!("{domain:08x}"),
+                        "{MAX_PEERS} peers live: a new clock domain is dropped (counted as peers_dropped)"
+                    );
+                }
+                return None;
+            }
+        }
         let p = self.peers.entry(domain).or_insert_with(|| Peer {
             host: Name::EMPTY,
             filter: ClockFilter::new(CLOCK_WINDOW, CLOCK_MAX_AGE_NANOS),
@@ -191,6 +333,7 @@ impl State {
         });
         p.session = session;
         p.t_last = now;
+        Some(p)
     }
 }
 
@@ -293,7 +436,7 @@ pub fn run(cfg: BridgeConfig, shutdown: &Shutdown) -> Result<(), BridgeError> {
     let ctx = Arc::new(Ctx {
         domain,
         session: now_nanos() ^ (u64::from(std::process::id()) << 40),
-        state: Mutex::new(State::default()),
+        state: Mutex::new(State::new(clock_timeout(&cfg))),
         shutdown: shutdown.clone(),
         cfg,
     });
@@ -372,6 +515,11 @@ pub fn run(cfg: BridgeConfig, shutdown: &Shutdown) -> Result<(), BridgeError> {
         malformed = s.malformed,
         refused = s.refused,
         unsynced = s.unsynced,
+        peers_dropped = s.peers_dropped,
+        peers_expired = s.peers_expired,
+        clock_unmatched = s.pending.unmatched,
+        targets_dropped = s.targets_dropped,
+        claim_errors = s.claim_errors,
         "bridge stopped"
     );
     drop(s);
@@ -395,7 +543,8 @@ fn clock_responder(
                 return;
             };
             let bytes = payload.to_bytes();
-            let t1 = match wire::decode(&bytes) {
+            // The requester's nonce, echoed where NTP has t1.
+            let nonce = match wire::decode(&bytes) {
                 Ok((h, body)) if h.kind == Kind::ClockRequest && h.domain != c.domain => {
                     wire::clock_request_body(body)
                 }
@@ -413,11 +562,30 @@ fn clock_responder(
             let mut out = Vec::with_capacity(wire::HEADER_BYTES + 56);
             let h = c.header(Kind::ClockReply);
             let t3 = c.wire_now();
-            wire::encode_clock_reply(&mut out, &h, [t1, t2, t3], &c.cfg.host);
+            wire::encode_clock_reply(&mut out, &h, [nonce, t2, t3], &c.cfg.host);
             let _ = query.reply(query.key_expr().clone(), out).wait();
         })
         .wait()
         .map_err(zerr)
+}
+
+/// A fresh clock-request nonce: SipHash, keyed by std's `RandomState`
+/// (random keys from the OS, once per process), of a counter — a keyed PRF,
+/// so nobody on the network can predict the next one, without a random
+/// number crate.
+fn clock_nonce() -> u64 {
+    use std::hash::BuildHasher as _;
+    static KEYS: std::sync::OnceLock<std::collections::hash_map::RandomState> =
+        std::sync::OnceLock::new();
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    KEYS.get_or_init(std::collections::hash_map::RandomState::new)
+        .hash_one(n)
+}
+
+/// How long a clock request waits for its replies.
+fn clock_timeout(cfg: &BridgeConfig) -> Duration {
+    cfg.clock_every.max(Duration::from_millis(100))
 }
 
 /// Exchanges stamps with every peer every `clock_every`.
@@ -426,36 +594,21 @@ fn clock_client(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeErro
     let mut req = Vec::with_capacity(wire::HEADER_BYTES + 8);
     while !ctx.shutdown.requested() {
         let h = ctx.header(Kind::ClockRequest);
-        wire::encode_clock_request(&mut req, &h, h.t_send_nanos);
+        // The request carries a nonce; its t1 stays here (clock::Pending).
+        let nonce = clock_nonce();
+        ctx.state().pending.sent(nonce, h.t_send_nanos);
+        wire::encode_clock_request(&mut req, &h, nonce);
         let c = ctx.clone();
         let sent = session
             .get(&key)
             .payload(req.clone())
-            .timeout(ctx.cfg.clock_every.max(Duration::from_millis(100)))
+            .timeout(clock_timeout(&ctx.cfg))
             .callback(move |reply| {
                 let t4 = c.wire_now();
                 let Ok(sample) = reply.result() else { return };
                 let bytes = sample.payload().to_bytes();
                 match wire::decode(&bytes) {
-                    Ok((h, body)) if h.kind == Kind::ClockReply && h.domain != c.domain => {
-                        let ([t1, t2, t3], host) = wire::clock_reply_body(body);
-                        let Some(e) = Exchange::of(t1, t2, t3, t4) else {
-                            c.state().refused += 1;
-                            return;
-                        };
-                        let mut s = c.state();
-                        s.seen(h.domain, h.session, now_nanos());
-                        if let Some(p) = s.peers.get_mut(&h.domain) {
-                            if host.as_str().is_empty() {
-                                return;
-                            }
-                            p.host = host;
-                            p.filter.add(e);
-                            p.estimate = p.filter.estimate(e.t_local_nanos);
-                        }
-                    }
-                    Ok((h, _)) if h.kind == Kind::ClockReply => {}
-                    Ok(_) => c.state().refused += 1,
+                    Ok((h, body)) => c.state().clock_reply(c.domain, &h, body, t4, now_nanos()),
                     Err(_) => c.state().malformed += 1,
                 }
             })
@@ -541,6 +694,30 @@ fn status_loop(ctx: &Arc<Ctx>) -> Result<(), BridgeError> {
         if now >= next_log {
             next_log = now + 10_000_000_000;
             let p = snapshot.peers();
+            let (dropped, last) = {
+                let s = ctx.state();
+                (
+                    [
+                        s.peers_dropped,
+                        s.peers_expired,
+                        s.pending.unmatched,
+                        s.targets_dropped,
+                        s.claim_errors,
+                    ],
+                    s.target_dropped,
+                )
+            };
+            if dropped.iter().any(|&n| n > 0) {
+                tracing::warn!(
+                    peers_dropped = dropped[0],
+                    peers_expired = dropped[1],
+                    clock_unmatched = dropped[2],
+                    targets_dropped = dropped[3],
+                    last_target_dropped = %last,
+                    claim_errors = dropped[4],
+                    "bridge limits"
+                );
+            }
             tracing::info!(
                 received = snapshot.received,
                 sent = snapshot.sent,
@@ -855,16 +1032,6 @@ fn target_out(
             "target {target} is already published on bus {bus} (by its fusion service or a dead bridge not yet cleaned)"
         )));
     }
-    let slot = slot_service
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .create()
-        .map_err(|e| bus_err(&slot_name, e))?;
-    let sample = slot.loan_uninit().map_err(|e| bus_err(&slot_name, e))?;
-    let mut sample = sample.write_payload(PoseSlot::empty(target));
-    let slot_at: *mut PoseSlot = sample.payload_mut();
-    sample.send().map_err(|e| bus_err(&slot_name, e))?;
-
     let pose_name = bus.pose_service(&target)?;
     let pose_service = match node
         .service_builder(&pose_name)
@@ -909,6 +1076,17 @@ fn target_out(
         .notifier_builder()
         .create()
         .map_err(|e| bus_err(&pose_name, e))?;
+    // The slot last: once sent it is open, so every other step that can
+    // fail comes first (a slot left open with no writer would hold readers).
+    let slot = slot_service
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(|e| bus_err(&slot_name, e))?;
+    let sample = slot.loan_uninit().map_err(|e| bus_err(&slot_name, e))?;
+    let mut sample = sample.write_payload(PoseSlot::empty(target));
+    let slot_at: *mut PoseSlot = sample.payload_mut();
+    sample.send().map_err(|e| bus_err(&slot_name, e))?;
     Ok(Ok(TargetOut {
         name: target,
         slot,
@@ -977,8 +1155,7 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
         .with(zenoh::handlers::RingChannel::new(1))
         .wait()
         .map_err(zerr)?;
-    let mut targets: Vec<TargetOut> = Vec::new();
-    let mut refused: Vec<Name> = Vec::new();
+    let mut imports = Imports::new(MAX_IMPORTED_TARGETS);
     let mut stream: Option<StreamOut> = None;
     let mut next_retry = 0u64;
     let mut next_connect = 0u64;
@@ -989,7 +1166,7 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
     // them before the first pose.
     if let Some(list) = ctx.cfg.targets.clone() {
         for t in list {
-            claim(&ctx, &node, &mut targets, &mut refused, t)?;
+            imports.claim(&ctx, &node, t);
         }
     }
     while !ctx.shutdown.requested() {
@@ -1000,13 +1177,11 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
                 stream = stream_out(&node, &ctx.cfg.bus);
             }
             // A refused target is tried again: the other bridge may be gone.
-            for t in std::mem::take(&mut refused) {
-                claim(&ctx, &node, &mut targets, &mut refused, t)?;
-            }
+            imports.retry(&ctx, &node);
         }
         if now >= next_connect {
             next_connect = now + 100_000_000;
-            for t in &targets {
+            for t in &imports.targets {
                 let _ = t.slot.update_connections();
             }
         }
@@ -1056,17 +1231,7 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
             }
         }
         for (ph, pose) in wire::poses_body(body) {
-            import_one(
-                &ctx,
-                &node,
-                &mut targets,
-                &mut refused,
-                &mut stream,
-                &h,
-                t_in,
-                ph,
-                pose,
-            )?;
+            import_one(&ctx, &node, &mut imports, &mut stream, &h, t_in, ph, pose);
         }
     }
     Ok(())
@@ -1077,25 +1242,24 @@ fn poses_in(ctx: Arc<Ctx>, session: zenoh::Session) -> Result<(), BridgeError> {
 fn import_one(
     ctx: &Ctx,
     node: &Node<ipc::Service>,
-    targets: &mut Vec<TargetOut>,
-    refused: &mut Vec<Name>,
+    imports: &mut Imports,
     stream: &mut Option<StreamOut>,
     h: &Header,
     t_in: u64,
     mut ph: PoseHeader,
     pose: Pose,
-) -> Result<(), BridgeError> {
+) {
     {
         if let Err(why) =
             check_pose(&ph, &pose).and_then(|()| check_pose_stamps(&ph, &pose, h.t_send_nanos))
         {
             ctx.state().refused += 1;
             tracing::debug!(why, "pose refused");
-            return Ok(());
+            return;
         }
         let target = pose.target;
-        if !ctx.wants_target(&target) || refused.contains(&target) {
-            return Ok(());
+        if !ctx.wants_target(&target) || imports.retrying.contains(&target) {
+            return;
         }
         let offset = {
             let mut st = ctx.state();
@@ -1104,20 +1268,20 @@ fn import_one(
         };
         let Some(offset) = offset else {
             ctx.state().unsynced += 1;
-            return Ok(());
+            return;
         };
         let t_send_local = ctx.in_stamp(h.t_send_nanos, offset);
         if t_send_local > t_in.saturating_add(MAX_AHEAD_NANOS)
             || t_in.saturating_sub(t_send_local) > MAX_DELIVERY_NANOS
         {
             ctx.state().refused += 1;
-            return Ok(());
+            return;
         }
-        if !targets.iter().any(|t| t.name == target) {
-            claim(ctx, node, targets, refused, target)?;
+        if !imports.targets.iter().any(|t| t.name == target) {
+            imports.claim(ctx, node, target);
         }
-        let Some(out) = targets.iter_mut().find(|t| t.name == target) else {
-            return Ok(());
+        let Some(out) = imports.targets.iter_mut().find(|t| t.name == target) else {
+            return;
         };
         // One origin per target: a second host exporting the same target
         // is dropped while the first is live, never interleaved.
@@ -1130,7 +1294,7 @@ fn import_one(
                 if let Some(e) = st.target(target) {
                     e.other_origin += 1;
                 }
-                return Ok(());
+                return;
             }
             _ => out.origin = Some((h.domain, t_in)),
         }
@@ -1192,38 +1356,84 @@ fn import_one(
             e.hop_nanos = t_pub.saturating_sub(ph.t_bridge_out_nanos);
         }
     }
-    Ok(())
 }
 
-fn claim(
-    ctx: &Ctx,
-    node: &Node<ipc::Service>,
-    targets: &mut Vec<TargetOut>,
-    refused: &mut Vec<Name>,
-    t: Name,
-) -> Result<(), BridgeError> {
-    match target_out(node, &ctx.cfg.bus, t, ctx.cfg.max_readers)? {
-        Ok(out) => {
-            tracing::info!(target = %t, "importing");
-            targets.push(out);
-            if let Some(e) = ctx.state().target(t) {
-                e.state = BRIDGED_WAITING;
-            }
-        }
-        Err(why) => {
-            if !refused.contains(&t) {
-                refused.push(t);
-            }
-            let mut st = ctx.state();
-            if let Some(e) = st.target(t) {
-                if e.state != BRIDGED_REFUSED {
-                    tracing::warn!(target = %t, "refused: {why}");
-                }
-                e.state = BRIDGED_REFUSED;
-            }
+/// What a render node's bridge imports: the targets it holds, and the names
+/// it keeps trying every second — refused (another bridge or the local
+/// fusion service holds them) or whose services could not be made — at most
+/// `max` names in all. A name beyond is counted and dropped; a name whose
+/// services fail is counted and tried again, never the end of the worker.
+struct Imports {
+    targets: Vec<TargetOut>,
+    retrying: Vec<Name>,
+    max: usize,
+}
+
+impl Imports {
+    fn new(max: usize) -> Self {
+        Self {
+            targets: Vec::new(),
+            retrying: Vec::new(),
+            max,
         }
     }
-    Ok(())
+
+    /// Claims `t` unless it is handled already or `max` names are.
+    fn claim(&mut self, ctx: &Ctx, node: &Node<ipc::Service>, t: Name) {
+        if self.targets.iter().any(|o| o.name == t) || self.retrying.contains(&t) {
+            return;
+        }
+        if self.targets.len() + self.retrying.len() >= self.max {
+            let mut st = ctx.state();
+            st.targets_dropped += 1;
+            st.refused += 1;
+            st.target_dropped = t;
+            if st.targets_dropped == 1 {
+                tracing::warn!(
+                    target = %t,
+                    "{} target names handled already: poses of further names are dropped (counted as targets_dropped)",
+                    self.max
+                );
+            }
+            return;
+        }
+        self.try_claim(ctx, node, t);
+    }
+
+    /// Tries every name again that could not be claimed.
+    fn retry(&mut self, ctx: &Ctx, node: &Node<ipc::Service>) {
+        for t in std::mem::take(&mut self.retrying) {
+            self.try_claim(ctx, node, t);
+        }
+    }
+
+    fn try_claim(&mut self, ctx: &Ctx, node: &Node<ipc::Service>, t: Name) {
+        let why = match target_out(node, &ctx.cfg.bus, t, ctx.cfg.max_readers) {
+            Ok(Ok(out)) => {
+                tracing::info!(target = %t, "importing");
+                self.targets.push(out);
+                if let Some(e) = ctx.state().target(t) {
+                    e.state = BRIDGED_WAITING;
+                }
+                return;
+            }
+            Ok(Err(why)) => why,
+            Err(e) => {
+                let mut st = ctx.state();
+                st.claim_errors += 1;
+                st.publish_errors += 1;
+                format!("its services cannot be made: {e}")
+            }
+        };
+        self.retrying.push(t);
+        let mut st = ctx.state();
+        if let Some(e) = st.target(t) {
+            if e.state != BRIDGED_REFUSED {
+                tracing::warn!(target = %t, "refused, tried again every second: {why}");
+            }
+            e.state = BRIDGED_REFUSED;
+        }
+    }
 }
 
 /// The local raw queue's service, opened as a driver opens it.
@@ -1473,6 +1683,191 @@ mod tests {
             ..Pose::empty(Name::new("head").expect("valid name"))
         };
         (h, p)
+    }
+
+    /// A clock reply of `host` echoing `first` (the nonce of the request),
+    /// with the peer's stamps `t2`, `t3`.
+    fn clock_reply(host: &str, first: u64, t2: u64, t3: u64) -> (Header, Vec<u8>) {
+        let h = Header {
+            kind: Kind::ClockReply,
+            domain: ClockDomain::of_host(host).0,
+            session: 5,
+            t_send_nanos: t3,
+        };
+        let mut out = Vec::new();
+        wire::encode_clock_reply(&mut out, &h, [first, t2, t3], &Name::new(host).unwrap());
+        (h, out[wire::HEADER_BYTES..].to_vec())
+    }
+
+    #[test]
+    fn a_forged_or_replayed_clock_reply_does_not_move_the_offset() {
+        let mut st = State::new(Duration::from_millis(100));
+        let own = ClockDomain::of_host("me").0;
+        let peer = ClockDomain::of_host("host-a").0;
+        // A genuine exchange: request 77 sent at t1, the peer 5 ms ahead,
+        // 200 µs round trip.
+        let t1 = 1_000_000_000;
+        st.pending.sent(77, t1);
+        let (h, body) = clock_reply("host-a", 77, t1 + 5_100_000, t1 + 5_100_000);
+        st.clock_reply(own, &h, &body, t1 + 200_000, t1 + 200_000);
+        let genuine = st.peers[&peer].estimate.unwrap();
+        assert_eq!(genuine.offset_nanos, 5_000_000);
+        // A forger answers no request of ours but picks t1 itself, just
+        // before it arrives, so that its round trip looks tiny and the
+        // minimum-delay filter would prefer its offset of 1 s.
+        let t4 = t1 + 50_000_000;
+        st.pending.sent(78, t4 - 1_000_000);
+        let (h, body) = clock_reply("host-a", t4 - 10, t4 + 1_000_000_000, t4 + 1_000_000_000);
+        st.clock_reply(own, &h, &body, t4, t4);
+        // And a replay of the genuine reply, later.
+        let (h, body) = clock_reply("host-a", 77, t1 + 5_100_000, t1 + 5_100_000);
+        st.clock_reply(own, &h, &body, t4 + 1_000, t4 + 1_000);
+        let p = &st.peers[&peer];
+        assert_eq!(p.filter.exchanges, 1, "only the genuine exchange is used");
+        assert_eq!(p.estimate, Some(genuine));
+        assert_eq!(st.pending.unmatched, 2);
+        // A reply speaking for a domain that is not its host name's.
+        let (mut h, body) = clock_reply("host-b", 78, t4, t4);
+        h.domain = peer;
+        st.clock_reply(own, &h, &body, t4 + 2_000, t4 + 2_000);
+        assert_eq!(st.peers[&peer].filter.exchanges, 1);
+        // Two unmatched, one speaking for another domain.
+        assert_eq!(st.refused, 3);
+    }
+
+    #[test]
+    fn a_flood_of_fresh_clock_domains_keeps_the_peer_table_bounded() {
+        let mut st = State::new(Duration::from_millis(100));
+        let own = ClockDomain::of_host("me").0;
+        // Poses, status or raw messages of 10 000 made-up domains: nothing
+        // is kept for a domain without a clock exchange.
+        for d in 1..=10_000u32 {
+            assert!(!st.seen(d, 1, 1_000 + u64::from(d)));
+        }
+        assert!(st.peers.is_empty());
+        // A genuine peer, then a rogue that sees our requests answering
+        // each under ever new host names (so ever new domains), as many
+        // times as a request may be answered.
+        let t1 = 1_000_000_000;
+        st.pending.sent(1, t1);
+        let (h, body) = clock_reply("host-a", 1, t1 + 100_000, t1 + 100_000);
+        st.clock_reply(own, &h, &body, t1 + 200_000, t1 + 200_000);
+        for r in 0..1_000u64 {
+            let t = t1 + 1_000_000 * (r + 1);
+            st.pending.sent(100 + r, t);
+            for i in 0..MAX_BRIDGE_PEERS - 1 {
+                let (h, body) = clock_reply(&format!("rogue-{r}-{i}"), 100 + r, t, t);
+                st.clock_reply(own, &h, &body, t + 100, t + 100);
+            }
+            // The genuine peer keeps answering: it is never pushed out.
+            let (h, body) = clock_reply("host-a", 100 + r, t + 100_000, t + 100_000);
+            st.clock_reply(own, &h, &body, t + 200_000, t + 200_000);
+        }
+        assert_eq!(st.peers.len(), MAX_PEERS);
+        assert!(st.peers.contains_key(&ClockDomain::of_host("host-a").0));
+        assert!(st.peers_dropped > 5_000, "{} dropped", st.peers_dropped);
+        // Peers silent for the expiry time make room for a new one.
+        let late = t1 + 2_000_000_000 + PEER_EXPIRY_NANOS;
+        st.pending.sent(5_000, late);
+        let (h, body) = clock_reply("host-c", 5_000, late, late);
+        st.clock_reply(own, &h, &body, late + 100, late + 100);
+        assert!(st.peers.contains_key(&ClockDomain::of_host("host-c").0));
+        assert_eq!(st.peers_expired, MAX_PEERS as u64);
+        assert_eq!(st.peers.len(), 1);
+    }
+
+    /// A bridge context on a bus of its own, for tests that touch iceoryx2.
+    fn test_ctx(bus: &str) -> Ctx {
+        let cfg = BridgeConfig {
+            bus: BusName::new(&format!("t-{bus}-{}", std::process::id())).unwrap(),
+            host: Name::new("me").unwrap(),
+            role: Role::Render,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            key_prefix: "trackbus/test".into(),
+            targets: None,
+            devices: Vec::new(),
+            max_readers: 4,
+            limits: trackbus_fusion::service::Limits {
+                workspace_m: 100.0,
+                max_future_nanos: 1_000_000_000,
+                max_age_nanos: 1_000_000_000,
+            },
+            clock_every: Duration::from_millis(100),
+            zenoh_config: None,
+            test_clock_offset_nanos: 0,
+        };
+        Ctx {
+            domain: ClockDomain::of_host("me").0,
+            session: 1,
+            state: Mutex::new(State::new(Duration::from_millis(100))),
+            shutdown: Shutdown::manual(),
+            cfg,
+        }
+    }
+
+    /// Files of `bus` left in shared memory or iceoryx2's directories.
+    fn leftovers(bus: &BusName) -> Vec<String> {
+        let prefix = bus.file_prefix();
+        let mut found = Vec::new();
+        for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/nodes"] {
+            for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.contains(&prefix) {
+                    found.push(format!("{dir}/{name}"));
+                }
+            }
+        }
+        found
+    }
+
+    #[test]
+    fn a_target_whose_services_cannot_be_made_is_skipped_not_fatal() {
+        let ctx = test_ctx("bridge-claim");
+        {
+            let node = join::<ipc::Service>(&ctx.cfg.bus, "bridge/test").unwrap();
+            // Someone holds the target's pose service with another type:
+            // the bridge cannot make it.
+            let clash = Name::new("clash").unwrap();
+            let pose_name = ctx.cfg.bus.pose_service(&clash).unwrap();
+            let _other = node
+                .service_builder(&pose_name)
+                .publish_subscribe::<u64>()
+                .create()
+                .unwrap();
+            let mut imports = Imports::new(MAX_IMPORTED_TARGETS);
+            imports.claim(&ctx, &node, clash);
+            assert_eq!(ctx.state().claim_errors, 1);
+            assert_eq!(imports.retrying, vec![clash]);
+            // The next target is imported as usual; the failed one is tried
+            // again (and fails again), counted each time.
+            imports.claim(&ctx, &node, Name::new("fine").unwrap());
+            assert_eq!(imports.targets.len(), 1);
+            imports.retry(&ctx, &node);
+            assert_eq!(ctx.state().claim_errors, 2);
+            assert_eq!(imports.retrying, vec![clash]);
+            let st = ctx.state();
+            let t = st.targets.iter().find(|t| t.target == clash).unwrap();
+            assert_eq!(t.state, BRIDGED_REFUSED);
+        }
+        assert_eq!(leftovers(&ctx.cfg.bus), Vec::<String>::new());
+    }
+
+    #[test]
+    fn a_flood_of_new_target_names_is_bounded() {
+        let ctx = test_ctx("bridge-flood");
+        {
+            let node = join::<ipc::Service>(&ctx.cfg.bus, "bridge/test").unwrap();
+            let mut imports = Imports::new(3);
+            for i in 0..70 {
+                imports.claim(&ctx, &node, Name::new(&format!("flood-{i}")).unwrap());
+            }
+            assert_eq!(imports.targets.len(), 3);
+            let st = ctx.state();
+            assert_eq!((st.targets_dropped, st.refused), (67, 67));
+            assert_eq!(st.target_dropped.as_str(), "flood-69");
+        }
+        assert_eq!(leftovers(&ctx.cfg.bus), Vec::<String>::new());
     }
 
     #[test]

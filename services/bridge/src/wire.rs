@@ -14,8 +14,8 @@
 //! | poses | `count: u32`, message sequence `u32` (per sender session, from 1, wrapping past 0; 0 = not numbered), then `count` × ([`PoseHeader`] + [`Pose`]), 1 ≤ count ≤ [`MAX_BATCH`] |
 //! | raw | [`RawHeader`] + [`RawSample`] |
 //! | status | [`BusStatus`] |
-//! | clock request | `t1` |
-//! | clock reply | `t1, t2, t3` + host [`Name`] |
+//! | clock request | a nonce `u64` (the requester keeps its `t1`) |
+//! | clock reply | the request's nonce, `t2`, `t3` + host [`Name`] |
 
 use trackbus_schema::{BusStatus, Name, Pose, PoseHeader, RawHeader, RawSample};
 
@@ -41,9 +41,9 @@ pub enum Kind {
     Raw = 2,
     /// The bus status of the tracking host.
     Status = 3,
-    /// A clock exchange request (`t1`).
+    /// A clock exchange request (a nonce).
     ClockRequest = 4,
-    /// A clock exchange reply (`t1`, `t2`, `t3`, host name).
+    /// A clock exchange reply (the nonce, `t2`, `t3`, host name).
     ClockReply = 5,
 }
 
@@ -311,13 +311,13 @@ pub fn encode_status(out: &mut Vec<u8>, h: &Header, status: &BusStatus) {
     unsafe { put_pod(out, status) };
 }
 
-/// Encodes a clock request carrying `t1`.
-pub fn encode_clock_request(out: &mut Vec<u8>, h: &Header, t1: u64) {
+/// Encodes a clock request carrying `nonce`.
+pub fn encode_clock_request(out: &mut Vec<u8>, h: &Header, nonce: u64) {
     put_header(out, h);
-    out.extend_from_slice(&t1.to_le_bytes());
+    out.extend_from_slice(&nonce.to_le_bytes());
 }
 
-/// Encodes a clock reply.
+/// Encodes a clock reply: `t` is the request's nonce, `t2`, `t3`.
 pub fn encode_clock_reply(out: &mut Vec<u8>, h: &Header, t: [u64; 3], host: &Name) {
     put_header(out, h);
     for x in t {
@@ -363,12 +363,12 @@ pub fn raw_body(body: &[u8]) -> (RawHeader, RawSample) {
     (get_pod(body), get_pod(&body[n..]))
 }
 
-/// `t1` of a clock request body.
+/// The nonce of a clock request body.
 pub fn clock_request_body(body: &[u8]) -> u64 {
     u64_at(body, 0)
 }
 
-/// `(t1, t2, t3, host)` of a clock reply body.
+/// `([nonce, t2, t3], host)` of a clock reply body.
 pub fn clock_reply_body(body: &[u8]) -> ([u64; 3], Name) {
     let mut name = [0u8; Name::CAPACITY];
     name.copy_from_slice(&body[24..24 + Name::CAPACITY]);
