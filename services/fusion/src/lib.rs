@@ -10,6 +10,7 @@
 //! refused samples per device, publishes the bus status, reloads
 //! `registration.toml` when it changes, and sweeps dead processes' resources.
 
+pub mod anticipate;
 pub mod devices;
 pub mod inertial;
 pub mod opto;

@@ -76,6 +76,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let node = join::<ipc::Service>(&bus, "fusion")?;
     let mut fusion = Fusion::start(node, settings)
         .with_context(|| format!("cannot start the fusion service on bus {bus}"))?;
+    fusion.precise_waits();
     fusion.run(&shutdown)?;
     Ok(())
 }

@@ -111,6 +111,20 @@ struct Window {
     e2e: Vec<u64>,
 }
 
+impl Fusion<iceoryx2::prelude::ipc::Service> {
+    /// Lets the anticipating wait (`wait = "event"`, `anticipate = true`)
+    /// sleep on the raw listener's socket with a timeout that ends on time:
+    /// the listener's own timed wait ends only on the kernel's next tick
+    /// after its timeout (a socket receive timeout), too late to open a
+    /// polling window just before a sample.
+    pub fn precise_waits(&mut self) {
+        use iceoryx2::prelude::FileDescriptorBased;
+        // SAFETY: the descriptor is only polled for readability while the
+        // listener, which owns it, lives in `self`.
+        self.wait_fd = Some(unsafe { self.raw_listener.file_descriptor().native_handle() });
+    }
+}
+
 /// The running fusion service.
 pub struct Fusion<S: Service> {
     node: Node<S>,
@@ -151,6 +165,11 @@ pub struct Fusion<S: Service> {
     unlogged_invalid: u64,
     /// Dead-node sweeps so far.
     sweeps: u64,
+    /// When periodic devices' next samples are due (`wait = "event"`).
+    anticipate: crate::anticipate::Anticipator,
+    /// The raw listener's file descriptor, for sleeps that end on time
+    /// (see [`Fusion::precise_waits`]).
+    wait_fd: Option<i32>,
     /// Held while running: the bus's one fusion-service slot.
     _owner: Notifier<S>,
 }
@@ -451,6 +470,8 @@ impl<S: Service> Fusion<S> {
             sensor_silent: vec![false; n_targets],
             unlogged_invalid: 0,
             sweeps: 0,
+            anticipate: crate::anticipate::Anticipator::new(),
+            wait_fd: None,
             _owner: owner,
             settings,
         };
@@ -681,7 +702,7 @@ impl<S: Service> Fusion<S> {
         }
         if !unregistered.is_empty() && (first || self.registration.generation > 0) {
             tracing::warn!(
-                systems = %unregistered.join(", "),
+                systems = ?unregistered,
                 "no registration for these tracking systems: their samples are used as display coordinates"
             );
         }
@@ -690,6 +711,9 @@ impl<S: Service> Fusion<S> {
     /// Runs until `shutdown` is triggered.
     pub fn run(&mut self, shutdown: &Shutdown) -> Result<(), FusionError> {
         let mut last_activity = now_nanos();
+        if self.settings.wait == WaitStrategy::Event && self.settings.lab.fusion.anticipate {
+            crate::anticipate::precise_timers();
+        }
         while !shutdown.requested() {
             let n = self.drain();
             let now = now_nanos();
@@ -699,6 +723,26 @@ impl<S: Service> Fusion<S> {
             self.housekeeping(now);
             match self.settings.wait {
                 WaitStrategy::Spin => std::hint::spin_loop(),
+                WaitStrategy::Event if n == 0 && self.settings.lab.fusion.anticipate => {
+                    use crate::anticipate::Next;
+                    match self.anticipate.next(now) {
+                        Next::Poll => std::hint::spin_loop(),
+                        Next::SleepUntil(t) => {
+                            let deadline = self.next_deadline().min(t);
+                            let woken = match self.wait_fd {
+                                Some(fd) => self.sleep_on_fd(fd, now, deadline)?,
+                                None => self.block_until(now, deadline)?,
+                            };
+                            let after = now_nanos();
+                            // Woken by the timer, or by a sample after the
+                            // timer should have fired: it was that late.
+                            if deadline == t && (!woken || after > t) {
+                                self.anticipate.woke_by_timer(t, after);
+                            }
+                        }
+                        Next::Sleep => self.block(now)?,
+                    }
+                }
                 WaitStrategy::Event => {
                     if n == 0 {
                         self.block(now)?;
@@ -719,13 +763,35 @@ impl<S: Service> Fusion<S> {
 
     fn block(&mut self, now: u64) -> Result<(), FusionError> {
         let deadline = self.next_deadline();
+        self.block_until(now, deadline).map(|_| ())
+    }
+
+    /// Sleeps until a driver's event or `deadline`, to the microsecond (a
+    /// listener's own timed wait ends only on the kernel's next tick after
+    /// its timeout); true if an event came, which is then taken.
+    fn sleep_on_fd(&mut self, fd: i32, now: u64, deadline: u64) -> Result<bool, FusionError> {
         let timeout = deadline.saturating_sub(now).clamp(1, MAX_BLOCK);
+        if crate::anticipate::readable_within(fd, timeout) {
+            let mut woken = false;
+            match self.raw_listener.try_wait(|_| woken = true) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(true),
+                Err(e) => Err(FusionError::Wait(format!("{e:?}"))),
+            }
+        } else {
+            Ok(false)
+        }
+    }
+
+    /// Sleeps until a driver's event or `deadline`; true if an event came.
+    fn block_until(&mut self, now: u64, deadline: u64) -> Result<bool, FusionError> {
+        let timeout = deadline.saturating_sub(now).clamp(1, MAX_BLOCK);
+        let mut woken = false;
         match self
             .raw_listener
-            .timed_wait(|_| {}, Duration::from_nanos(timeout))
+            .timed_wait(|_| woken = true, Duration::from_nanos(timeout))
         {
             // A signal ends the wait early; the loop then sees the stop request.
-            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(woken),
             Err(e) => Err(FusionError::Wait(format!("{e:?}"))),
         }
     }
@@ -786,6 +852,8 @@ impl<S: Service> Fusion<S> {
         if admission != Admission::Use {
             return;
         }
+        let p = self.devices.entries()[idx].period_nanos();
+        self.anticipate.on_sample(idx, p, h.t_publish_nanos, t_in);
         let input = match validate(h, s, t_in, &self.limits) {
             Ok(Some(r)) => r,
             Ok(None) => return,
@@ -1057,6 +1125,7 @@ impl<S: Service> Fusion<S> {
             t.roll_rate(now);
         }
         let w = std::mem::take(&mut self.window);
+        let a = self.anticipate.take_counters();
         let mut e2e = w.e2e;
         let p = Percentiles::of(&mut e2e);
         let dropped: u64 = self.devices.entries().iter().map(|e| e.dropped).sum();
@@ -1066,6 +1135,10 @@ impl<S: Service> Fusion<S> {
             poses_hz = w.poses,
             sample_to_out_p50_us = p.p50 / 1000,
             sample_to_out_p99_us = p.p99 / 1000,
+            anticipated = a.caught,
+            anticipation_missed = a.missed,
+            polled_us = a.polled_nanos / 1000,
+            wake_late_us = self.anticipate.wake_late_nanos() / 1000,
             dropped,
             rejected,
             "summary"

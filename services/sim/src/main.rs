@@ -116,6 +116,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut summary = Summary::new(Duration::from_secs(1));
     let mut faults_injected = 0u64;
     let mut sample_index = 0u64;
+    // Ground truth of the tick's samples, published after the wake-up so
+    // the fusion service is not kept waiting for it (issue 13).
+    let mut truths = Vec::with_capacity(model.sensor_count());
+    // Once: `std::process::id()` is a system call each time.
+    let pid = std::process::id();
     while pacer.wait(&shutdown) {
         let t_read = now_nanos();
         let t_sample = t_read.saturating_sub(latency_nanos).max(start);
@@ -162,13 +167,24 @@ fn run(args: &Args) -> anyhow::Result<()> {
             match publisher.publish_deferred(stamps, &sample) {
                 Ok(seq) => {
                     summary.count();
-                    publish_truth(&truth, &publisher, device, seq, stamps, sensor, &m.truth);
+                    truths.push((seq, stamps, sensor, m.truth));
                 }
                 Err(e) => tracing::debug!("{e}"),
             }
         }
         // All sensors of one tick were sampled together: one wake-up.
         publisher.wake();
+        for (seq, stamps, sensor, pose) in truths.drain(..) {
+            publish_truth(
+                &truth,
+                &publisher,
+                (device, pid),
+                seq,
+                stamps,
+                sensor,
+                &pose,
+            );
+        }
         if let Some(rate) = summary.due() {
             let c = publisher.counters();
             tracing::info!(
@@ -192,7 +208,7 @@ type TruthPublisher = trackbus_support::publish::TruthPublisher<ipc::Service>;
 fn publish_truth(
     truth: &TruthPublisher,
     raw: &RawPublisher<ipc::Service>,
-    device: trackbus_schema::Name,
+    (device, pid): (trackbus_schema::Name, u32),
     seq: u64,
     stamps: Stamps,
     sensor: usize,
@@ -208,7 +224,7 @@ fn publish_truth(
     h.t_sample_nanos = stamps.t_sample_nanos;
     h.t_read_nanos = stamps.t_read_nanos;
     h.t_publish_nanos = now_nanos();
-    h.driver_pid = std::process::id();
+    h.driver_pid = pid;
     let chunk = chunk.write_payload(RawSample::new(
         sensor as u16,
         Measurement::Pose(Pose6::from_isometry(pose)),

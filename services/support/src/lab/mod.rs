@@ -125,6 +125,12 @@ pub struct FusionSection {
     /// For `spin-then-block`: how long to keep polling after a sample, µs.
     #[serde(default = "default_spin_us")]
     pub spin_us: u64,
+    /// For `event`: poll briefly just before a periodic device's next sample
+    /// is due instead of waiting to be woken for it (issue 13: the wake-up
+    /// is most of a pose's age on a virtual machine). Costs CPU only while a
+    /// periodic device streams; nothing while idle.
+    #[serde(default = "default_anticipate")]
+    pub anticipate: bool,
     /// How many renderer processes may read one target at once.
     #[serde(default = "default_readers")]
     pub max_readers: usize,
@@ -175,6 +181,9 @@ fn default_stale_hysteresis_ms() -> u64 {
 fn default_spin_us() -> u64 {
     200
 }
+fn default_anticipate() -> bool {
+    true
+}
 fn default_readers() -> usize {
     64
 }
@@ -205,6 +214,7 @@ impl Default for FusionSection {
         Self {
             wait: WaitStrategy::default(),
             spin_us: default_spin_us(),
+            anticipate: default_anticipate(),
             max_readers: default_readers(),
             raw_queue: default_raw_queue(),
             raw_queue_ms: default_raw_queue_ms(),
