@@ -1806,8 +1806,11 @@ mod tests {
         }
     }
 
-    /// Files of `bus` left in shared memory or iceoryx2's directories.
+    /// Files of `bus` left in shared memory or iceoryx2's directories,
+    /// after its process-wide management segment is removed (as TestBus
+    /// does once no node of the bus is left).
     fn leftovers(bus: &BusName) -> Vec<String> {
+        trackbus_support::shutdown::remove_global_mgmt_if_idle(&bus.iceoryx_config());
         let prefix = bus.file_prefix();
         let mut found = Vec::new();
         for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/nodes"] {
