@@ -36,10 +36,7 @@ fn a_rate_is_a_number_and_a_list_is_a_list() {
     let lab = lab.to_str().unwrap();
     let json = ["--bus", &bus.name, "--config", lab, "--log-format", "json"];
     let mut fusion = bus.spawn("trackbus-fusion", &json);
-    let mut sim = bus.spawn(
-        "trackbus-sim",
-        &[&json[..], &["--device-id", "a"]].concat(),
-    );
+    let mut sim = bus.spawn("trackbus-sim", &[&json[..], &["--device-id", "a"]].concat());
 
     let summary = wait_for(LONG, "the driver's summary line", || {
         line_with(&sim.stderr(), "summary")
