@@ -274,7 +274,8 @@ fn fitted_slopes_match_the_camera_tilt_and_remove_the_drift() {
     );
     for k in 0..2 {
         assert!(
-            (fitted[k] - expected[k]).abs() < 0.005,
+            // Measured: 2e-5 (x), 3e-4 (y).
+            (fitted[k] - expected[k]).abs() < 0.002,
             "slope {k}: fitted {} expected {}",
             fitted[k],
             expected[k]
@@ -324,7 +325,8 @@ fn fitted_slopes_match_the_camera_tilt_and_remove_the_drift() {
     eprintln!("fused after {after_slopes:?} ({} poses)", after.len());
     for k in 0..2 {
         assert!(
-            after_slopes[k].abs() < 0.01 && after_slopes[k].abs() < 0.25 * expected[k].abs(),
+            // Measured: 4e-6 (x), 1e-5 (y), from 0.052 and 0.087 before.
+            after_slopes[k].abs() < 0.002,
             "the fusion's drift after: {after_slopes:?} (before {before_slopes:?})"
         );
     }
