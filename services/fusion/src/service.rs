@@ -772,8 +772,7 @@ impl<S: Service> Fusion<S> {
     fn sleep_on_fd(&mut self, fd: i32, now: u64, deadline: u64) -> Result<bool, FusionError> {
         let timeout = deadline.saturating_sub(now).clamp(1, MAX_BLOCK);
         if crate::anticipate::readable_within(fd, timeout) {
-            let mut woken = false;
-            match self.raw_listener.try_wait(|_| woken = true) {
+            match self.raw_listener.try_wait(|_| {}) {
                 Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(true),
                 Err(e) => Err(FusionError::Wait(format!("{e:?}"))),
             }
@@ -784,11 +783,10 @@ impl<S: Service> Fusion<S> {
 
     /// Sleeps until a driver's event or `deadline`; true if an event came.
     fn block_until(&mut self, now: u64, deadline: u64) -> Result<bool, FusionError> {
-        let timeout = deadline.saturating_sub(now).clamp(1, MAX_BLOCK);
         let mut woken = false;
         match self
             .raw_listener
-            .timed_wait(|_| woken = true, Duration::from_nanos(timeout))
+            .timed_wait(|_| woken = true, listener_timeout(now, deadline))
         {
             // A signal ends the wait early; the loop then sees the stop request.
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(woken),
@@ -1372,10 +1370,30 @@ pub fn validate(
     })))
 }
 
+/// The timeout of a listener's timed wait from `now` to `deadline`. The
+/// listener waits with a socket receive timeout (`SO_RCVTIMEO`), which has
+/// microsecond resolution and means "no timeout" at zero: a deadline less
+/// than a microsecond away must not become a wait for ever (with a device
+/// that never publishes, the service would hang and miss its stop signal).
+fn listener_timeout(now: u64, deadline: u64) -> Duration {
+    Duration::from_nanos(deadline.saturating_sub(now).clamp(1_000, MAX_BLOCK))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use trackbus_schema::{Orientation, Pose6};
+
+    #[test]
+    fn a_listener_wait_is_never_shorter_than_its_resolution() {
+        // SO_RCVTIMEO takes whole microseconds; zero waits for ever.
+        for (now, deadline) in [(10, 10), (10, 11), (10, 999), (0, 0), (5, 1)] {
+            let t = listener_timeout(now, deadline);
+            assert!(t.as_micros() >= 1, "{now}..{deadline}: {t:?}");
+        }
+        assert_eq!(listener_timeout(0, 2_000).as_micros(), 2);
+        assert_eq!(listener_timeout(0, u64::MAX).as_nanos(), MAX_BLOCK as u128);
+    }
 
     const NOW: u64 = 100_000_000_000;
 
