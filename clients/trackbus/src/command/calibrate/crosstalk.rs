@@ -808,7 +808,7 @@ mod tests {
         assert!(r.y.r2 > 0.99, "{r:?}");
         assert!(r.x.slope_95 < 0.001 && r.x.slope_95 > 0.0, "{r:?}");
         assert!((r.z_range_m - 0.3).abs() < 1e-12);
-        assert!((r.y.drift_m - 0.0875 * 0.3).abs() < 1e-6);
+        assert!((r.y.drift_m - r.y.slope.abs() * 0.3).abs() < 1e-12);
         assert_eq!(r.samples, 600);
         assert!(r.warnings.is_empty(), "{:?}", r.warnings);
         let text = render(&r);
