@@ -128,7 +128,9 @@ pub struct FusionSection {
     /// For `event`: poll briefly just before a periodic device's next sample
     /// is due instead of waiting to be woken for it (issue 13: the wake-up
     /// is most of a pose's age on a virtual machine). Costs CPU only while a
-    /// periodic device streams; nothing while idle.
+    /// periodic device streams; nothing while idle. Off by default: it
+    /// doubles the service's CPU per 1 kHz device and its p99 is worse on a
+    /// loaded machine, for ~30 µs at p50 (BENCHMARKS.md (f)).
     #[serde(default = "default_anticipate")]
     pub anticipate: bool,
     /// How many renderer processes may read one target at once.
@@ -182,7 +184,7 @@ fn default_spin_us() -> u64 {
     200
 }
 fn default_anticipate() -> bool {
-    true
+    false
 }
 fn default_readers() -> usize {
     64
